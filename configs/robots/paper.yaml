@@ -1,0 +1,42 @@
+# The paper's simulated Dubins car (REFERENCE §1–2). A point robot; limits are the research
+# code's (not realistic for any TurtleBot). Differences from the code are listed in README.
+name: paper
+description: Paper benchmark robot — v in [0, 2] m/s, omega in ±6π rad/s, point robot, 10 s episodes
+v_min: 0.0
+v_max: 2.0
+omega_max: 18.84955592153876   # 6π
+robot_radius: 0.0
+collision_margin: 0.2
+safe_distance: 0.5
+control_dt: 0.1
+sim_dt: 0.01
+episode_s: 10.0
+goal_tolerance: 0.75
+lidar:
+  n_rays: 32
+  fov_deg: 360.0
+  max_range: 20.0
+  range_min: 0.0
+  mount: [0.0, 0.0, 0.0]
+  scan_hz: 10.0
+world:
+  room_half: 5.0
+  wall_thickness: 0.25
+  n_boxes: 8
+  box_side: [0.75, 1.75]
+  box_centre_half: 4.0
+  start_half: 4.5
+  start_clearance: 0.5
+  goal: [0.0, 0.0]
+  goal_clearance: 0.5
+  keep_goal_free: true
+controller:
+  n_v: 8
+  n_omega: 8
+  v_offset: 0.0
+  alpha_h: 0.3
+  alpha_v: 0.99
+  eps_h: 0.5
+  goal_lambdas: [0.01, 1.0, 1000.0]
+  explore_lambdas: [1000.0, 1000.0, -0.1]
+  explore_sampling: true

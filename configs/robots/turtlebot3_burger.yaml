@@ -1,0 +1,47 @@
+# TurtleBot 3 Burger with the LDS-01 lidar (REFERENCE §3). Firmware ceilings 0.2108 m/s and
+# 2.635 rad/s. At 0.21 m/s the paper's 10 m room and 10 s episodes make no sense, so this profile
+# has its own world: a 4 m room, 6 smaller boxes, 60 s episodes, 0.25 m goal tolerance.
+# d_c = 0.2 m from the base centre covers the 0.105 m footprint radius, the lidar's 0.032 m offset
+# and the LDS-01's 0.12 m minimum range (nothing closer than d_c can go unseen).
+name: turtlebot3_burger
+description: TurtleBot 3 Burger, LDS-01 at 5 Hz, 4 m room, 60 s episodes
+v_min: 0.0
+v_max: 0.21
+omega_max: 2.63
+wheel_radius: 0.033
+wheel_separation: 0.160
+robot_radius: 0.105
+collision_margin: 0.2
+safe_distance: 0.35
+control_dt: 0.1
+sim_dt: 0.01
+episode_s: 60.0
+goal_tolerance: 0.25
+lidar:
+  n_rays: 32
+  fov_deg: 360.0
+  max_range: 3.5
+  range_min: 0.12
+  mount: [-0.032, 0.0, 0.0]
+  scan_hz: 5.0
+world:
+  room_half: 2.0
+  wall_thickness: 0.1
+  n_boxes: 6
+  box_side: [0.3, 0.6]
+  box_centre_half: 1.6
+  start_half: 1.8
+  start_clearance: 0.35
+  goal: [0.0, 0.0]
+  goal_clearance: 0.35
+  keep_goal_free: true
+controller:
+  n_v: 8
+  n_omega: 8
+  v_offset: 0.0
+  alpha_h: 0.3
+  alpha_v: 0.995
+  eps_h: 0.15
+  goal_lambdas: [0.01, 1.0, 1000.0]
+  explore_lambdas: [1000.0, 1000.0, -0.1]
+  explore_sampling: true

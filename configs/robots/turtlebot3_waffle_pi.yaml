@@ -1,0 +1,45 @@
+# TurtleBot 3 Waffle Pi with the LDS-01 lidar (REFERENCE §3). Firmware ceilings 0.2661 m/s,
+# 1.854 rad/s (a little margin kept). Same 4 m world as the Burger with 4 boxes: the 0.22 m
+# footprint needs wider gaps. d_c = 0.32 m covers the 0.22 m radius and the 0.064 m lidar offset.
+name: turtlebot3_waffle_pi
+description: TurtleBot 3 Waffle Pi, LDS-01 at 5 Hz, 4 m room, 60 s episodes
+v_min: 0.0
+v_max: 0.26
+omega_max: 1.82
+wheel_radius: 0.033
+wheel_separation: 0.287
+robot_radius: 0.22
+collision_margin: 0.32
+safe_distance: 0.5
+control_dt: 0.1
+sim_dt: 0.01
+episode_s: 60.0
+goal_tolerance: 0.25
+lidar:
+  n_rays: 32
+  fov_deg: 360.0
+  max_range: 3.5
+  range_min: 0.12
+  mount: [-0.064, 0.0, 0.0]
+  scan_hz: 5.0
+world:
+  room_half: 2.0
+  wall_thickness: 0.1
+  n_boxes: 4
+  box_side: [0.3, 0.6]
+  box_centre_half: 1.6
+  start_half: 1.8
+  start_clearance: 0.5
+  goal: [0.0, 0.0]
+  goal_clearance: 0.5
+  keep_goal_free: true
+controller:
+  n_v: 8
+  n_omega: 8
+  v_offset: 0.0
+  alpha_h: 0.3
+  alpha_v: 0.995
+  eps_h: 0.15
+  goal_lambdas: [0.01, 1.0, 1000.0]
+  explore_lambdas: [1000.0, 1000.0, -0.1]
+  explore_sampling: true

@@ -1,0 +1,163 @@
+"""Learned certificates: the observation-space CBF h(o) and CLF V(ρ, φ), and their checkpoint format.
+
+h(o) = h_σ(max_i e_θ(o_i)) − min_i ‖o_i‖ + d_c   (h ≤ 0 safe; permutation invariant over points)
+V(ρ, φ) = ½ V_ω(ρ, sin φ, cos φ)² + ρ² + ½(1 − cos φ)   (V ≥ 0; the square keeps V_ω's term ≥ 0)
+
+A checkpoint is one torch file holding the weights and a metadata dict (profile, rays, d_c, α_h,
+α_V, candidate grid, training command, seed, metrics); `load_checkpoint` refuses to load it into a
+configuration it was not trained for.
+"""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from locus_runtime.profiles import RobotProfile
+
+HIDDEN = 48
+CHECKPOINT_DIR = Path(__file__).resolve().parent / "checkpoints"
+
+
+def mlp(sizes: list[int]) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:])):
+        layers.append(nn.Linear(a, b))
+        if i < len(sizes) - 2:
+            layers.append(nn.ReLU())
+    return nn.Sequential(*layers)
+
+
+def goal_features(goal: torch.Tensor) -> torch.Tensor:
+    """Goal (…, 2) in the robot frame → (ρ, sin φ, cos φ), φ the bearing of the goal."""
+    rho = goal.norm(dim=-1, keepdim=True)
+    unit = goal / rho.clamp_min(1e-9)
+    return torch.cat([rho, unit[..., 1:2], unit[..., 0:1]], -1)
+
+
+class Certificates(nn.Module):
+    """oCBF + oCLF. `h` takes lidar points (…, R, 2); `V` takes the goal in the robot frame (…, 2)."""
+
+    def __init__(self, collision_margin: float, hidden: int = HIDDEN):
+        super().__init__()
+        self.collision_margin = float(collision_margin)
+        self.encoder = mlp([2, hidden, hidden, hidden])
+        self.cbf_head = mlp([hidden, hidden, hidden, 1])
+        self.clf_net = mlp([3, hidden, hidden, 1])
+
+    def h(self, points: torch.Tensor) -> torch.Tensor:
+        """h for scans (B, R, 2) → (B,)."""
+        return self.h_after(points, torch.zeros(1, 3, dtype=points.dtype))[:, 0]
+
+    def h_after(self, points: torch.Tensor, motions: torch.Tensor) -> torch.Tensor:
+        """h of each scan (B, R, 2) seen from M displaced frames (M, 3) → (B, M).
+
+        The lookahead o' = T⁻¹ o is affine in o, so it folds into the encoder's first layer:
+        one (B·R, 2) × (2, M·48) product replaces transforming B·M·R points — same math, fewer ops.
+        """
+        first, second, third = self.encoder[0], self.encoder[2], self.encoder[4]
+        w, b = first.weight, first.bias  # (48, 2), (48,)
+        c, s = torch.cos(motions[:, 2:3]), torch.sin(motions[:, 2:3])  # M, 1
+        ax = w[:, 0] * c - w[:, 1] * s  # M, 48: coefficient of (o - t).x
+        ay = w[:, 0] * s + w[:, 1] * c
+        bias = b - motions[:, 0:1] * ax - motions[:, 1:2] * ay  # M, 48
+        n, r, m, k = points.shape[0], points.shape[1], motions.shape[0], w.shape[0]
+        z = points.reshape(-1, 2) @ torch.stack([ax, ay]).reshape(2, m * k)
+        z = torch.relu(z.view(n, r, m, k) + bias)
+        z = torch.relu(second(z))
+        code = third(z).amax(dim=1)  # n, m, 48
+        nearest = (points[:, :, None, :] - motions[None, None, :, :2]).norm(dim=-1).amin(dim=1)
+        return self.cbf_head(code).squeeze(-1) - nearest + self.collision_margin
+
+    def V(self, goal: torch.Tensor) -> torch.Tensor:
+        f = goal_features(goal)
+        rho, cos_phi = f[..., 0], f[..., 2]
+        return 0.5 * self.clf_net(f).squeeze(-1) ** 2 + rho**2 + 0.5 * (1 - cos_phi)
+
+
+class StateCertificates(nn.Module):
+    """State-based CBF baseline: h(x) = h_σ(x, y, sin θ, cos θ) over the world state, no lidar."""
+
+    def __init__(self, collision_margin: float, hidden: int = HIDDEN):
+        super().__init__()
+        self.collision_margin = float(collision_margin)
+        self.cbf_net = mlp([4, hidden, hidden, hidden, 1])
+        self.clf_net = mlp([3, hidden, hidden, 1])
+
+    def h(self, state: torch.Tensor) -> torch.Tensor:
+        f = torch.stack([state[..., 0], state[..., 1], torch.sin(state[..., 2]), torch.cos(state[..., 2])], -1)
+        return self.cbf_net(f).squeeze(-1)
+
+    V = Certificates.V
+
+
+class CheckpointMismatch(ValueError):
+    """A checkpoint was trained for a different configuration than the one asked to use it."""
+
+
+def metadata_for(profile: RobotProfile, **extra) -> dict:
+    """The configuration facts a checkpoint must agree with to be used."""
+    return {
+        "profile": profile.name,
+        "n_rays": profile.lidar.n_rays,
+        "fov_deg": profile.lidar.fov_deg,
+        "max_range": profile.lidar.max_range,
+        "collision_margin": profile.collision_margin,
+        "alpha_h": profile.controller.alpha_h,
+        "alpha_v": profile.controller.alpha_v,
+        "grid": profile.grid().tolist(),
+        "control_dt": profile.control_dt,
+        **extra,
+    }
+
+
+CHECKED_KEYS = ("n_rays", "fov_deg", "max_range", "collision_margin", "alpha_h", "alpha_v", "control_dt")
+
+
+def check_compatible(meta: dict, profile: RobotProfile, source: str = "checkpoint") -> None:
+    """Raise CheckpointMismatch naming every key where the checkpoint and the profile disagree."""
+    want = metadata_for(profile)
+    bad = []
+    for key in CHECKED_KEYS:
+        if not math.isclose(float(meta[key]), float(want[key]), rel_tol=1e-6, abs_tol=1e-9):
+            bad.append(f"{key}: checkpoint {meta[key]} vs profile {want[key]}")
+    if not np.allclose(np.asarray(meta["grid"]), np.asarray(want["grid"]), atol=1e-6):
+        bad.append(f"grid: checkpoint has {len(meta['grid'])} candidates, profile {len(want['grid'])} (or other values)")
+    if bad:
+        raise CheckpointMismatch(
+            f"{source} was trained for profile {meta['profile']!r} and does not match profile "
+            f"{profile.name!r}: " + "; ".join(bad))
+
+
+def save_checkpoint(path: str | Path, model: nn.Module, meta: dict) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    kind = "state_cbf" if isinstance(model, StateCertificates) else "locus"
+    torch.save({"format": "locus-checkpoint-1", "kind": kind, "metadata": meta,
+                "state_dict": model.state_dict()}, path)
+
+
+def load_checkpoint(path: str | Path, profile: RobotProfile | None = None) -> tuple[nn.Module, dict]:
+    """Load weights + metadata; with `profile`, refuse a checkpoint trained for another configuration."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint {path} does not exist")
+    blob = torch.load(path, map_location="cpu", weights_only=True)
+    if not isinstance(blob, dict) or blob.get("format") != "locus-checkpoint-1":
+        raise CheckpointMismatch(f"{path} is not a LOCUS checkpoint")
+    meta = blob["metadata"]
+    if profile is not None:
+        check_compatible(meta, profile, source=str(path))
+    cls = StateCertificates if blob["kind"] == "state_cbf" else Certificates
+    model = cls(meta["collision_margin"])
+    model.load_state_dict(blob["state_dict"])
+    model.eval()
+    return model, meta
+
+
+def default_checkpoint(profile: str, kind: str = "locus") -> Path:
+    """Path of the shipped checkpoint for a profile (`locus_runtime/checkpoints/<profile>/<kind>.pt`)."""
+    return CHECKPOINT_DIR / profile / f"{kind}.pt"

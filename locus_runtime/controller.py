@@ -1,0 +1,127 @@
+"""The hybrid goal-seeking / exploratory controller (paper §IV), batched over robots.
+
+Input: `CandidateValues` (h, V now and h', V' for every candidate input). Per-robot state
+(`HybridState`: mode, h_0, V_0) is explicit so the supervisor node holds exactly what the benchmark
+holds. Both modes enforce the CBF condition h' ≤ (1 − α_h) h on every candidate that satisfies it:
+a violating candidate is chosen only when none satisfies it (and the decision says so).
+
+Goal-seeking: argmin λ1‖u‖ + λ2[V' − α_V V]₊ + λ3[h' − (1 − α_h)h]₊ over the CBF-feasible set;
+if the chosen input violates the CLF condition, switch to exploratory with h_0 = h, V_0 = V.
+Exploratory: sample from Pr(u) ∝ exp(−(λ1[h' − (1−α_h)h]₊ + λ2[|h' − h_0| − ε_h]₊ + λ3 v²)),
+zero where the CBF condition fails or |h' − h_0| ≥ ε_h; back to goal-seeking once V < α_V V_0.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from locus_runtime.lookahead import CandidateValues
+from locus_runtime.profiles import RobotProfile
+
+GOAL_SEEKING, EXPLORATORY = 0, 1
+MODE_NAMES = {GOAL_SEEKING: "goal_seeking", EXPLORATORY: "exploratory"}
+
+
+@dataclass
+class HybridState:
+    """Mode memory of each robot: the supervisor's whole state."""
+
+    mode: np.ndarray  # (N,) int: GOAL_SEEKING or EXPLORATORY
+    h0: np.ndarray  # (N,) h when exploration began
+    V0: np.ndarray  # (N,) V when exploration began
+
+    @classmethod
+    def initial(cls, n: int) -> "HybridState":
+        return cls(np.zeros(n, dtype=np.int64), np.zeros(n), np.zeros(n))
+
+    def take(self, idx) -> "HybridState":
+        return HybridState(self.mode[idx].copy(), self.h0[idx].copy(), self.V0[idx].copy())
+
+    def put(self, idx, sub: "HybridState") -> None:
+        self.mode[idx], self.h0[idx], self.V0[idx] = sub.mode, sub.h0, sub.V0
+
+
+@dataclass
+class Decision:
+    u: np.ndarray  # (B, 2) command
+    index: np.ndarray  # (B,) chosen candidate (-1: stopped at the goal)
+    mode: np.ndarray  # (B,) mode after this decision
+    cbf_feasible: np.ndarray  # (B,) some candidate satisfies the CBF condition
+    cbf_ok: np.ndarray  # (B,) the chosen candidate satisfies it
+    switched: np.ndarray  # (B,) the mode changed in this decision
+    at_goal: np.ndarray  # (B,) within goal tolerance: command is zero
+
+
+def leaky_relu(x: np.ndarray, leak: float) -> np.ndarray:
+    return np.maximum(x, leak * x)
+
+
+class HybridController:
+    def __init__(self, profile: RobotProfile):
+        self.profile = profile
+        self.cfg = profile.controller
+        self.grid = profile.grid().astype(np.float64)
+
+    def cbf_violation(self, vals: CandidateValues) -> np.ndarray:
+        """(B, K): h' − (1 − α_h) h; ≤ 0 where the CBF condition holds."""
+        return vals.h_next - (1 - self.cfg.alpha_h) * vals.h[:, None]
+
+    def goal_cost(self, vals: CandidateValues, cbf_viol: np.ndarray) -> np.ndarray:
+        l1, l2, l3 = self.cfg.goal_lambdas
+        clf_viol = vals.V_next - self.cfg.alpha_v * vals.V[:, None]
+        norm_u = np.linalg.norm(self.grid, axis=1)[None, :]
+        return l1 * norm_u + l2 * leaky_relu(clf_viol, self.cfg.leak) + l3 * leaky_relu(cbf_viol, self.cfg.leak)
+
+    def explore_logits(self, vals: CandidateValues, cbf_viol: np.ndarray, h0: np.ndarray) -> np.ndarray:
+        """Unnormalised log-probabilities; −inf where the paper's distribution is zero."""
+        l1, l2, l3 = self.cfg.explore_lambdas
+        band = np.abs(vals.h_next - h0[:, None]) - self.cfg.eps_h
+        energy = (l1 * leaky_relu(cbf_viol, self.cfg.leak) + l2 * leaky_relu(band, self.cfg.leak)
+                  + l3 * self.grid[None, :, 0] ** 2)
+        return np.where((cbf_viol <= 0) & (band < 0), -energy, -np.inf)
+
+    def select(self, vals: CandidateValues, state: HybridState, rng: np.random.Generator) -> tuple[Decision, HybridState]:
+        b = len(vals.h)
+        rows = np.arange(b)
+        mode, h0, V0 = state.mode.copy(), state.h0.copy(), state.V0.copy()
+        cbf_viol = self.cbf_violation(vals)
+        cbf_ok_all = cbf_viol <= 0
+        feasible = cbf_ok_all.any(1)
+
+        # exploratory → goal-seeking once V has dropped below α_V V_0
+        back = (mode == EXPLORATORY) & (vals.V < self.cfg.alpha_v * V0)
+        mode[back] = GOAL_SEEKING
+
+        # goal-seeking: penalty argmin restricted to CBF-feasible candidates when there are any
+        cost = self.goal_cost(vals, cbf_viol)
+        cost = np.where(cbf_ok_all | ~feasible[:, None], cost, np.inf)
+        choice = cost.argmin(1)
+        clf_fails = vals.V_next[rows, choice] - self.cfg.alpha_v * vals.V > 0
+        enter = (mode == GOAL_SEEKING) & clf_fails
+        mode[enter], h0[enter], V0[enter] = EXPLORATORY, vals.h[enter], vals.V[enter]
+
+        explore = mode == EXPLORATORY
+        if explore.any():
+            logits = self.explore_logits(vals.take(explore), cbf_viol[explore], h0[explore])
+            if self.cfg.explore_sampling:
+                logits = logits + rng.gumbel(size=logits.shape)  # Gumbel-max = exact categorical sample
+            pick = logits.argmax(1)
+            empty = ~np.isfinite(logits).any(1)
+            if empty.any():
+                # nothing in the band: keep the CBF condition and stay nearest the h_0 level set;
+                # with no CBF-feasible candidate at all, take the least-violating one
+                ok = cbf_ok_all[explore]
+                score = np.where(ok, -np.abs(vals.h_next[explore] - h0[explore, None]), -np.inf)
+                score = np.where(feasible[explore][:, None], score, -cbf_viol[explore])
+                pick = np.where(empty, score.argmax(1), pick)
+            choice[explore] = pick
+
+        at_goal = vals.rho < self.profile.goal_tolerance
+        u = self.grid[choice].copy()
+        u[at_goal] = 0.0
+        index = np.where(at_goal, -1, choice)
+        decision = Decision(u=u, index=index, mode=mode.copy(), cbf_feasible=feasible,
+                            cbf_ok=cbf_ok_all[rows, choice] | at_goal, switched=mode != state.mode,
+                            at_goal=at_goal)
+        return decision, HybridState(mode, h0, V0)

@@ -1,0 +1,117 @@
+"""2D lidar: batched ray casting, scan → robot-frame points, and resampling of real scans.
+
+Conventions follow sensor_msgs/LaserScan: ranges along bearings CCW from the lidar's +x axis; a ray
+with no return is `inf`. The controller consumes points (x, y) in base_link, saturated at max range.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from locus_runtime.profiles import LidarConfig
+from locus_runtime.world import Worlds
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+
+
+def lidar_origin(poses: np.ndarray, mount) -> np.ndarray:
+    """World pose (N, 3) of the lidar for base poses (N, 3) and a mount (x, y, yaw) in base_link."""
+    mx, my, myaw = mount
+    c, s = np.cos(poses[:, 2]), np.sin(poses[:, 2])
+    return np.stack([poses[:, 0] + c * mx - s * my, poses[:, 1] + s * mx + c * my, poses[:, 2] + myaw], -1)
+
+
+def cast_ranges(worlds: Worlds, poses: np.ndarray, cfg: LidarConfig, rng: np.random.Generator | None = None,
+                env: np.ndarray | None = None) -> np.ndarray:
+    """Ranges (N, R) for robots at `poses` (N, 3) in worlds[env]; `inf` where a ray sees nothing.
+
+    A lidar inside an obstacle reads 0 on every ray. Noise, spurious short returns and dropouts are
+    drawn from `rng` when the config enables them; readings below `range_min` are lost (`inf`), as
+    on a real LDS.
+    """
+    origin = lidar_origin(poses, cfg.mount)
+    bearings = origin[:, 2:3] + cfg.angles()[None, :]  # N, R
+    d = np.stack([np.cos(bearings), np.sin(bearings)], -1)  # N, R, 2
+    segs, polys, circ = worlds._arrays(env)
+    p = origin[:, None, None, :2]  # N, 1, 1, 2
+    a = segs[:, None, :, :2]
+    s = segs[:, None, :, 2:] - a
+    r = d[:, :, None, :]
+    denom = _cross(r, s)  # N, R, S
+    qp = a - p
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = _cross(qp, s) / denom
+        u = _cross(qp, r) / denom
+    hit = (np.abs(denom) > 1e-12) & (t >= 0) & (u >= 0) & (u <= 1) & (polys[:, None, :] >= 0)
+    t_seg = np.where(hit, t, np.inf).min(-1)
+    # circles: |p + t d - c|^2 = rad^2
+    oc = origin[:, None, None, :2] - circ[:, None, :, :2]  # N, 1, C, 2
+    b = (oc * d[:, :, None, :]).sum(-1)
+    cc = (oc * oc).sum(-1) - circ[:, None, :, 2] ** 2
+    disc = b * b - cc
+    sq = np.sqrt(np.maximum(disc, 0))
+    t_near = -b - sq
+    t_circ = np.where(t_near >= 0, t_near, -b + sq)
+    ok = (disc >= 0) & (t_circ >= 0) & (circ[:, None, :, 2] > 0)
+    t_circ = np.where(ok, t_circ, np.inf).min(-1)
+    ranges = np.minimum(t_seg, t_circ)
+    inside = worlds.inside(origin[:, None, :2], env)[:, 0]
+    ranges[inside] = 0.0
+    ranges[ranges > cfg.max_range] = np.inf
+    if rng is not None and (cfg.noise_std > 0 or cfg.spurious_rate > 0 or cfg.dropout_rate > 0):
+        ranges = _corrupt(ranges, cfg, rng)
+    if cfg.range_min > 0:
+        ranges[ranges < cfg.range_min] = np.inf
+    return ranges
+
+
+def _corrupt(ranges: np.ndarray, cfg: LidarConfig, rng: np.random.Generator) -> np.ndarray:
+    ranges = ranges.copy()
+    finite = np.isfinite(ranges)
+    if cfg.noise_std > 0:
+        ranges[finite] += rng.normal(0.0, cfg.noise_std, finite.sum())
+        ranges = np.where(finite, np.clip(ranges, 0.0, cfg.max_range), ranges)
+    if cfg.spurious_rate > 0:
+        spur = rng.random(ranges.shape) < cfg.spurious_rate
+        upper = np.minimum(ranges, cfg.max_range)
+        ranges[spur] = rng.uniform(cfg.range_min, upper[spur])
+    if cfg.dropout_rate > 0:
+        ranges[rng.random(ranges.shape) < cfg.dropout_rate] = np.inf
+    return ranges
+
+
+def ranges_to_points(ranges: np.ndarray, cfg: LidarConfig) -> np.ndarray:
+    """Ranges (..., R) → points (..., R, 2) in base_link; no-return / invalid rays saturate at max range."""
+    r = np.asarray(ranges, dtype=np.float64)
+    r = np.where(np.isfinite(r) & (r >= cfg.range_min) & (r <= cfg.max_range), r, cfg.max_range)
+    mx, my, myaw = cfg.mount
+    bearings = cfg.angles() + myaw
+    return np.stack([mx + r * np.cos(bearings), my + r * np.sin(bearings)], -1)
+
+
+def scan_points(worlds: Worlds, poses: np.ndarray, cfg: LidarConfig, rng=None, env=None) -> np.ndarray:
+    """Points (N, R, 2) in base_link that the controller sees (ray cast, then saturate)."""
+    return ranges_to_points(cast_ranges(worlds, poses, cfg, rng, env), cfg)
+
+
+def resample_scan(ranges, angle_min: float, angle_increment: float, range_min: float, range_max: float,
+                  cfg: LidarConfig, angle_offset: float = 0.0) -> np.ndarray:
+    """Resample a real scan (any beam count / angular range) to the controller's rays.
+
+    Each controller ray takes the *nearest* valid return among the beams within half a ray
+    spacing of its bearing (conservative: a thin obstacle between rays is not lost). inf, NaN and
+    values outside [range_min, range_max] count as no return; a ray with none gets `inf`.
+    `angle_offset` rotates the beams first (a lidar mounted with a yaw relative to its frame).
+    Returns (n_rays,) ranges in the lidar frame.
+    """
+    r = np.asarray(ranges, dtype=np.float64).ravel()
+    beam = angle_min + angle_offset + angle_increment * np.arange(r.size)
+    valid = np.isfinite(r) & (r >= max(range_min, cfg.range_min)) & (r <= range_max)
+    r = np.where(valid, r, np.inf)
+    targets = cfg.angles()
+    spacing = np.deg2rad(cfg.fov_deg) / cfg.n_rays
+    diff = np.angle(np.exp(1j * (beam[None, :] - targets[:, None])))  # n_rays, B wrapped to (-pi, pi]
+    near = np.abs(diff) <= spacing / 2 + 1e-9
+    out = np.where(near, r[None, :], np.inf).min(1)
+    return out

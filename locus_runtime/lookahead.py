@@ -1,0 +1,66 @@
+"""Approximate one-step lookahead (paper §IV-A): predict o_{t+1}, g_{t+1} for every candidate input.
+
+The motion T_u of one control period comes from `dynamics.arc_motion`; future lidar points and the
+goal are the current ones expressed in the predicted frame, o' = T_u⁻¹ o. Everything is batched
+over robots (B) and candidates (K) and differentiable, so training backpropagates through it.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from locus_runtime.dynamics import arc_motion
+
+
+def inverse_transform(xy: torch.Tensor, motion: torch.Tensor) -> torch.Tensor:
+    """Points (B, M, 2) seen from each predicted pose: motion (K, 3) → (B, K, M, 2)."""
+    c, s = torch.cos(motion[:, 2]), torch.sin(motion[:, 2])
+    d = xy[:, None, :, :] - motion[None, :, None, :2]
+    x = c[None, :, None] * d[..., 0] + s[None, :, None] * d[..., 1]
+    y = -s[None, :, None] * d[..., 0] + c[None, :, None] * d[..., 1]
+    return torch.stack([x, y], -1)
+
+
+def candidate_motions(grid: np.ndarray, dt: float) -> torch.Tensor:
+    """SE(2) displacement (K, 3) of each candidate input held for one control period."""
+    return arc_motion(torch.as_tensor(grid, dtype=torch.float32), dt)
+
+
+def certificate_values(model, points: torch.Tensor, goal: torch.Tensor, motions: torch.Tensor):
+    """h (B,), V (B,), h' (B, K), V' (B, K) for points (B, R, 2) and goal (B, 2), differentiably.
+
+    The current scan is candidate 0 (identity motion), so one encoder call covers all K + 1.
+    """
+    motions = torch.cat([torch.zeros(1, 3, dtype=motions.dtype), motions])
+    h_all = model.h_after(points, motions)
+    v_all = model.V(inverse_transform(goal[:, None], motions)[:, :, 0])
+    return h_all[:, 0], v_all[:, 0], h_all[:, 1:], v_all[:, 1:]
+
+
+CHUNK = 32  # robots per encoder call: keeps the (chunk·R·K·48) activations in cache
+
+
+@dataclass
+class CandidateValues:
+    """Certificate values at the current observation and after each candidate input (numpy)."""
+
+    h: np.ndarray  # (B,)
+    V: np.ndarray  # (B,)
+    h_next: np.ndarray  # (B, K)
+    V_next: np.ndarray  # (B, K)
+    rho: np.ndarray  # (B,) range to goal
+
+    def take(self, idx) -> "CandidateValues":
+        return CandidateValues(self.h[idx], self.V[idx], self.h_next[idx], self.V_next[idx], self.rho[idx])
+
+
+def evaluate_candidates(model, points: np.ndarray, goal: np.ndarray, motions: torch.Tensor) -> CandidateValues:
+    """Inference form of `certificate_values` on numpy inputs: what the certificate evaluator runs."""
+    p = torch.as_tensor(np.asarray(points), dtype=torch.float32)
+    g = torch.as_tensor(np.asarray(goal), dtype=torch.float32)
+    with torch.inference_mode():
+        parts = [certificate_values(model, p[i:i + CHUNK], g[i:i + CHUNK], motions) for i in range(0, len(p), CHUNK)]
+    h, v, hn, vn = (torch.cat(x).numpy().astype(np.float64) for x in zip(*parts))
+    return CandidateValues(h, v, hn, vn, np.linalg.norm(np.asarray(goal, dtype=np.float64), axis=-1))

@@ -1,0 +1,77 @@
+"""The controller interface shared by LOCUS, every baseline, the benchmark and the nodes.
+
+A policy maps a batch of observations to commands. `idx` names which robots (environments) the
+rows are, so a policy with per-robot memory (LOCUS's mode state) keeps it across calls while
+finished robots drop out of the batch.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+import torch
+
+from locus_runtime.certificates import default_checkpoint, load_checkpoint
+from locus_runtime.controller import HybridController, HybridState
+from locus_runtime.lookahead import candidate_motions, evaluate_candidates
+from locus_runtime.profiles import RobotProfile
+
+
+@dataclass
+class Observation:
+    points: np.ndarray  # (B, R, 2) lidar contact points in base_link, saturated at max range
+    goal: np.ndarray  # (B, 2) goal in the robot frame (range/bearing from odometry)
+    pose: np.ndarray  # (B, 3) world pose — only state-based baselines may use it
+    goal_world: np.ndarray  # (B, 2)
+
+
+class Policy(Protocol):
+    name: str
+
+    def reset(self, n: int, seed: int) -> None:
+        """Start n robots; seed any randomness."""
+
+    def act(self, obs: Observation, idx: np.ndarray) -> np.ndarray:
+        """Commands (B, 2) = (v, ω) for the robots `idx` (B,)."""
+
+
+class LocusPolicy:
+    """oCBF/oCLF certificates + the hybrid controller; `modes` exposes each robot's current mode."""
+
+    name = "locus"
+
+    def __init__(self, profile: RobotProfile, checkpoint=None, model=None):
+        if model is None:
+            model, self.metadata = load_checkpoint(checkpoint or default_checkpoint(profile.name), profile)
+        else:
+            self.metadata = {}
+        self.model = model
+        self.controller = HybridController(profile)
+        self.motions = candidate_motions(profile.grid(), profile.control_dt)
+        self.reset(1, 0)
+
+    def reset(self, n: int, seed: int) -> None:
+        self.state = HybridState.initial(n)
+        self.rng = np.random.default_rng(seed)
+        self.last = None
+
+    @property
+    def modes(self) -> np.ndarray:
+        return self.state.mode
+
+    def act(self, obs: Observation, idx: np.ndarray) -> np.ndarray:
+        vals = evaluate_candidates(self.model, obs.points, obs.goal, self.motions)
+        decision, sub = self.controller.select(vals, self.state.take(idx), self.rng)
+        self.state.put(idx, sub)
+        self.last = (vals, decision)
+        return decision.u
+
+
+def make_policy(name: str, profile: RobotProfile, checkpoint=None) -> Policy:
+    """Controller by name: `locus` (others are registered by `locus_runtime.baselines`)."""
+    if name == "locus":
+        return LocusPolicy(profile, checkpoint)
+    from locus_runtime import baselines  # noqa: PLC0415 - optional heavy deps (cvxpy, sb3)
+
+    return baselines.make(name, profile, checkpoint)

@@ -1,0 +1,152 @@
+"""Robot profiles: kinematic limits, lidar, safety margins, world scale and controller constants.
+
+A profile is the single source of numbers that the simulator, the controller, training and the
+hardware bridge share. Profiles live in `configs/robots/<name>.yaml` and are validated at load.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from locus_runtime.config import CONFIG_DIR, ConfigError, from_dict, load_yaml
+
+
+@dataclass(frozen=True)
+class LidarConfig:
+    n_rays: int = 32
+    fov_deg: float = 360.0
+    max_range: float = 20.0
+    range_min: float = 0.0
+    mount: tuple[float, float, float] = (0.0, 0.0, 0.0)  # x, y, yaw of the lidar in base_link
+    noise_std: float = 0.0  # range noise σ (m)
+    spurious_rate: float = 0.0  # probability a ray returns a random short range
+    dropout_rate: float = 0.0  # probability a ray returns nothing (saturates at max range)
+    scan_hz: float = 10.0  # rate of the lidar itself (LDS-01: 5 Hz)
+
+    def __post_init__(self):
+        if self.n_rays < 3:
+            raise ConfigError(f"n_rays: need at least 3 rays, got {self.n_rays}")
+        if not 0 < self.fov_deg <= 360:
+            raise ConfigError(f"fov_deg: must be in (0, 360], got {self.fov_deg}")
+        if not self.max_range > self.range_min >= 0:
+            raise ConfigError("max_range: must exceed range_min >= 0")
+        for name in ("spurious_rate", "dropout_rate"):
+            if not 0 <= getattr(self, name) <= 1:
+                raise ConfigError(f"{name}: must be a probability in [0, 1]")
+
+    def angles(self) -> np.ndarray:
+        """Ray bearings in the lidar frame (CCW from +x), evenly spaced, no duplicated ray."""
+        fov = math.radians(self.fov_deg)
+        if self.fov_deg >= 360.0:
+            return -math.pi + fov * np.arange(self.n_rays) / self.n_rays
+        return np.linspace(-fov / 2, fov / 2, self.n_rays)
+
+
+@dataclass(frozen=True)
+class WorldConfig:
+    """Parameters of the seeded random world generator (REFERENCE §2 for `paper`)."""
+
+    room_half: float = 5.0  # interior is [-room_half, room_half]^2
+    wall_thickness: float = 0.25
+    n_boxes: int = 8
+    box_side: tuple[float, float] = (0.75, 1.75)
+    box_centre_half: float = 4.0
+    start_half: float = 4.5
+    start_clearance: float = 0.5
+    goal: tuple[float, float] = (0.0, 0.0)
+    goal_clearance: float = 0.5  # obstacles kept this far from the goal when keep_goal_free
+    keep_goal_free: bool = True
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """Constants of the hybrid oCBF/oCLF controller (paper §IV, REFERENCE §1–2)."""
+
+    n_v: int = 8
+    n_omega: int = 8
+    v_offset: float = 0.0  # the research code adds 0.1 m/s to every option; 0 keeps "stop" available
+    alpha_h: float = 0.3  # CBF condition h' <= (1 - alpha_h) h
+    alpha_v: float = 0.99  # CLF condition V' <= alpha_v V
+    eps_h: float = 0.5  # width of the explored band around the h_0 level set
+    goal_lambdas: tuple[float, float, float] = (0.01, 1.0, 1e3)  # ||u||, CLF, CBF
+    explore_lambdas: tuple[float, float, float] = (1e3, 1e3, -0.1)  # CBF, band, v^2
+    explore_sampling: bool = True  # sample the exploratory distribution (False: argmax, as the code)
+    leak: float = 0.001  # [x]_+ = max(x, leak * x)
+
+    def grid(self, v_min: float, v_max: float, omega_max: float) -> np.ndarray:
+        """Candidate inputs (K, 2): n_v speeds x (n_omega + zero) turn rates, de-duplicated."""
+        vs = np.unique(np.append(np.linspace(v_min, v_max, self.n_v), 0.0 if v_min <= 0 else v_min))
+        ws = np.unique(np.append(np.linspace(-omega_max, omega_max, self.n_omega), 0.0))
+        grid = np.stack(np.meshgrid(vs, ws, indexing="ij"), -1).reshape(-1, 2)
+        grid[:, 0] = np.minimum(grid[:, 0] + self.v_offset, v_max)
+        return np.unique(grid, axis=0).astype(np.float32)
+
+
+@dataclass(frozen=True)
+class RobotProfile:
+    name: str
+    description: str = ""
+    v_min: float = 0.0
+    v_max: float = 2.0
+    omega_max: float = 6 * math.pi
+    wheel_radius: float = 0.033
+    wheel_separation: float = 0.160
+    robot_radius: float = 0.0  # collision = clearance of the base centre <= robot_radius
+    collision_margin: float = 0.2  # d_c: observations with min ||o|| <= d_c are unsafe
+    safe_distance: float = 0.5  # training label: true clearance >= this is safe
+    control_dt: float = 0.1
+    sim_dt: float = 0.01
+    episode_s: float = 10.0
+    goal_tolerance: float = 0.75
+    lidar: LidarConfig = field(default_factory=LidarConfig)
+    world: WorldConfig = field(default_factory=WorldConfig)
+    controller: ControllerConfig = field(default_factory=ControllerConfig)
+
+    def __post_init__(self):
+        if not self.v_max > self.v_min >= 0:
+            raise ConfigError("v_max: must exceed v_min >= 0 (the unicycle drives forward)")
+        if self.omega_max <= 0:
+            raise ConfigError("omega_max: must be positive")
+        ratio = self.control_dt / self.sim_dt
+        if self.sim_dt <= 0 or abs(ratio - round(ratio)) > 1e-6:
+            raise ConfigError("sim_dt: control_dt must be a whole multiple of sim_dt")
+        if self.collision_margin < self.robot_radius:
+            raise ConfigError("collision_margin: must cover robot_radius (d_c >= footprint)")
+
+    @property
+    def substeps(self) -> int:
+        return int(round(self.control_dt / self.sim_dt))
+
+    def grid(self) -> np.ndarray:
+        return self.controller.grid(self.v_min, self.v_max, self.omega_max)
+
+    def clip(self, u: np.ndarray) -> np.ndarray:
+        """Clamp commands (..., 2) to the profile's limits."""
+        u = np.asarray(u, dtype=np.float64).copy()
+        u[..., 0] = np.clip(u[..., 0], self.v_min, self.v_max)
+        u[..., 1] = np.clip(u[..., 1], -self.omega_max, self.omega_max)
+        return u
+
+
+PROFILE_DIR = CONFIG_DIR / "robots"
+
+
+def available_profiles() -> list[str]:
+    return sorted(p.stem for p in PROFILE_DIR.glob("*.yaml"))
+
+
+def load_profile(name_or_path: str | Path) -> RobotProfile:
+    """Load a profile by name (`paper`, `turtlebot3_burger`, …) or from a YAML path."""
+    path = Path(name_or_path)
+    if not path.suffix:
+        path = PROFILE_DIR / f"{name_or_path}.yaml"
+        if not path.is_file():
+            raise ConfigError(f"unknown robot profile {name_or_path!r} (have: {', '.join(available_profiles())})")
+    data = load_yaml(path)
+    try:
+        return from_dict(RobotProfile, data)
+    except ConfigError as exc:
+        raise ConfigError(f"{path}: {exc}") from exc
