@@ -5,7 +5,8 @@ Input: `CandidateValues` (h, V now and h', V' for every candidate input). Per-ro
 holds. Both modes enforce the CBF condition h' ≤ (1 − α_h) h on every candidate that satisfies it:
 a violating candidate is chosen only when none satisfies it (and the decision says so).
 
-Goal-seeking: argmin λ1‖u‖ + λ2[V' − α_V V]₊ + λ3[h' − (1 − α_h)h]₊ over the CBF-feasible set;
+Goal-seeking: argmin λ1‖u‖ + λ2(V' − α_V V) + λ3[h' − (1 − α_h)h]₊ over the CBF-feasible set
+(`clf_term: leaky` uses the paper's λ2[V' − α_V V]₊);
 if the chosen input violates the CLF condition, switch to exploratory with h_0 = h, V_0 = V.
 Exploratory: sample from Pr(u) ∝ exp(−(λ1[h' − (1−α_h)h]₊ + λ2[|h' − h_0| − ε_h]₊ + λ3 v²)),
 zero where the CBF condition fails or |h' − h_0| ≥ ε_h; back to goal-seeking once V < α_V V_0.
@@ -71,7 +72,8 @@ class HybridController:
         l1, l2, l3 = self.cfg.goal_lambdas
         clf_viol = vals.V_next - self.cfg.alpha_v * vals.V[:, None]
         norm_u = np.linalg.norm(self.grid, axis=1)[None, :]
-        return l1 * norm_u + l2 * leaky_relu(clf_viol, self.cfg.leak) + l3 * leaky_relu(cbf_viol, self.cfg.leak)
+        clf_term = clf_viol if self.cfg.clf_term == "linear" else leaky_relu(clf_viol, self.cfg.leak)
+        return l1 * norm_u + l2 * clf_term + l3 * leaky_relu(cbf_viol, self.cfg.leak)
 
     def explore_logits(self, vals: CandidateValues, cbf_viol: np.ndarray, h0: np.ndarray) -> np.ndarray:
         """Unnormalised log-probabilities; −inf where the paper's distribution is zero."""

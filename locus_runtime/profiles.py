@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Literal
 from pathlib import Path
 
 import numpy as np
@@ -72,6 +73,9 @@ class ControllerConfig:
     alpha_v: float = 0.99  # CLF condition V' <= alpha_v V
     eps_h: float = 0.5  # width of the explored band around the h_0 level set
     goal_lambdas: tuple[float, float, float] = (0.01, 1.0, 1e3)  # ||u||, CLF, CBF
+    # "linear": λ2 (V' − α_V V) rewards fast progress (the research code); "leaky": λ2 [V' − α_V V]₊
+    # as the paper writes it, which with λ1‖u‖ picks the slowest input that satisfies the CLF
+    clf_term: Literal["linear", "leaky"] = "linear"
     explore_lambdas: tuple[float, float, float] = (1e3, 1e3, -0.1)  # CBF, band, v^2
     explore_sampling: bool = True  # sample the exploratory distribution (False: argmax, as the code)
     leak: float = 0.001  # [x]_+ = max(x, leak * x)

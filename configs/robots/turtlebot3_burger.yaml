@@ -43,5 +43,6 @@ controller:
   alpha_v: 0.995
   eps_h: 0.15
   goal_lambdas: [0.01, 1.0, 1000.0]
+  clf_term: linear
   explore_lambdas: [1000.0, 1000.0, -0.1]
   explore_sampling: true

@@ -1,0 +1,134 @@
+"""Batched closed-loop episodes: every environment steps together, one policy call per control step.
+
+Control at 1/control_dt with zero-order hold, plant integrated at 1/sim_dt; collision (clearance of
+the base centre ≤ robot_radius) and goal arrival are checked at every plant step. Robots that
+reached the goal or collided drop out of the batch.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from locus_runtime.dynamics import goal_in_body, step
+from locus_runtime.lidar import scan_points
+from locus_runtime.policy import Observation, Policy
+from locus_runtime.profiles import RobotProfile
+from locus_runtime.world import Worlds
+
+
+@dataclass
+class Episodes:
+    """Outcome of N episodes; trajectories are sampled at the control rate."""
+
+    reached: np.ndarray  # (N,) bool
+    collided: np.ndarray  # (N,) bool
+    time_to_goal: np.ndarray  # (N,) s, NaN if not reached
+    min_clearance: np.ndarray  # (N,) m over the whole episode
+    trajectories: np.ndarray  # (T+1, N, 3) poses; rows after an episode ended repeat the last pose
+    modes: np.ndarray  # (T, N) policy mode per control step (-1 if the policy has none / ended)
+    step_s: list[float] = field(default_factory=list)  # wall time of each batched policy call
+
+    @property
+    def n(self) -> int:
+        return len(self.reached)
+
+    def summary(self) -> dict:
+        t = self.time_to_goal[self.reached]
+        return {
+            "episodes": int(self.n),
+            "safety_rate": float(1 - self.collided.mean()),
+            "goal_rate": float(self.reached.mean()),
+            "mean_time_to_goal_s": float(t.mean()) if t.size else None,
+            "collisions": int(self.collided.sum()),
+            "timeouts": int((~self.reached & ~self.collided).sum()),
+        }
+
+
+def observe(worlds: Worlds, poses: np.ndarray, idx: np.ndarray, profile: RobotProfile, rng=None) -> Observation:
+    """What robots `idx` sense at `poses` (B, 3): lidar points and the goal in their own frame."""
+    goals = worlds.goals[idx]
+    return Observation(points=scan_points(worlds, poses, profile.lidar, rng, env=idx),
+                       goal=goal_in_body(poses, goals), pose=poses, goal_world=goals)
+
+
+def run_episodes(policy: Policy, worlds: Worlds, profile: RobotProfile, seed: int = 0,
+                 robot_radius: float | None = None, episode_s: float | None = None,
+                 sensor_rng: np.random.Generator | None = None, progress=None) -> Episodes:
+    """Run one episode per world, all batched. `progress(step, n_steps)` is called each control step."""
+    n = len(worlds)
+    radius = profile.robot_radius if robot_radius is None else robot_radius
+    n_steps = int(round((episode_s or profile.episode_s) / profile.control_dt))
+    policy.reset(n, seed)
+    poses = worlds.starts.copy()
+    active = np.ones(n, dtype=bool)
+    reached = np.zeros(n, dtype=bool)
+    collided = np.zeros(n, dtype=bool)
+    t_goal = np.full(n, np.nan)
+    traj = np.empty((n_steps + 1, n, 3))
+    traj[0] = poses
+    modes = np.full((n_steps, n), -1, dtype=np.int8)
+    min_clear = worlds.clearance(poses[:, None, :2])[:, 0]
+    step_s = []
+
+    def check(t: float) -> None:
+        idx = np.flatnonzero(active)
+        clear = worlds.clearance(poses[idx, None, :2], env=idx)[:, 0]
+        min_clear[idx] = np.minimum(min_clear[idx], clear)
+        hit = clear <= radius
+        home = ~hit & (np.linalg.norm(poses[idx, :2] - worlds.goals[idx], axis=1) < profile.goal_tolerance)
+        collided[idx[hit]] = True
+        reached[idx[home]] = True
+        t_goal[idx[home]] = t
+        active[idx[hit | home]] = False
+
+    check(0.0)
+    for k in range(n_steps):
+        if progress is not None:
+            progress(k, n_steps)
+        idx = np.flatnonzero(active)
+        if idx.size == 0:
+            traj[k + 1:] = poses
+            break
+        t = k * profile.control_dt
+        if worlds.has_motion:
+            worlds.set_time(t)
+        obs = observe(worlds, poses[idx], idx, profile, sensor_rng)
+        start = time.perf_counter()
+        u = profile.clip(policy.act(obs, idx))
+        step_s.append(time.perf_counter() - start)
+        if hasattr(policy, "modes"):
+            modes[k, idx] = policy.modes[idx]
+        for j in range(profile.substeps):
+            moving = np.flatnonzero(active)
+            keep = np.isin(idx, moving)
+            poses[idx[keep]] = step(poses[idx[keep]], u[keep], profile.sim_dt)
+            tj = t + (j + 1) * profile.sim_dt
+            if worlds.has_motion:
+                worlds.set_time(tj)
+            check(tj)
+        traj[k + 1] = poses
+    return Episodes(reached, collided, t_goal, min_clear, traj, modes, step_s)
+
+
+def time_decisions(policy: Policy, observations: list[Observation], repeats: int = 1) -> np.ndarray:
+    """Wall time (s) of single-robot decisions (batch of one), as a deployed robot runs them."""
+    policy.reset(1, 0)
+    idx = np.zeros(1, dtype=np.int64)
+    out = []
+    for _ in range(repeats):
+        for obs in observations:
+            start = time.perf_counter()
+            policy.act(obs, idx)
+            out.append(time.perf_counter() - start)
+    return np.asarray(out)
+
+
+def sample_observations(worlds: Worlds, profile: RobotProfile, n: int) -> list[Observation]:
+    """Single-robot observations at the start poses of the first n worlds (decision-time samples)."""
+    out = []
+    for i in range(min(n, len(worlds))):
+        idx = np.array([i])
+        out.append(observe(worlds, worlds.starts[idx], idx, profile))
+    return out
