@@ -6,6 +6,7 @@ over robots (B) and candidates (K) and differentiable, so training backpropagate
 """
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -56,11 +57,52 @@ class CandidateValues:
         return CandidateValues(self.h[idx], self.V[idx], self.h_next[idx], self.V_next[idx], self.rho[idx])
 
 
+class _Values(torch.nn.Module):
+    def __init__(self, model, motions: torch.Tensor):
+        super().__init__()
+        self.model = model
+        self.register_buffer("motions", motions)
+
+    def forward(self, points, goal):
+        return certificate_values(self.model, points, goal, self.motions)
+
+
+class CandidateEvaluator:
+    """`certificate_values` compiled for one model and one candidate set: what a control loop calls.
+
+    The torch code is traced and frozen, which constant-folds the lookahead into the encoder's first
+    layer and removes per-op Python overhead (≈ 2× faster for one robot). Same function, same
+    numbers. It re-compiles by itself if the model's weights change (e.g. during training).
+    """
+
+    def __init__(self, model, motions: torch.Tensor):
+        self.model = model
+        self.motions = motions
+        self._fn = None
+        self._version = None
+
+    def _weights_version(self) -> tuple:
+        return tuple(p._version for p in self.model.parameters())
+
+    def __call__(self, points: np.ndarray, goal: np.ndarray) -> CandidateValues:
+        p = torch.as_tensor(np.asarray(points), dtype=torch.float32)
+        g = torch.as_tensor(np.asarray(goal), dtype=torch.float32)
+        with torch.inference_mode():
+            if self._fn is None or self._version != self._weights_version():
+                self._version = self._weights_version()
+                with warnings.catch_warnings():  # TorchScript is deprecated but is the compile-free option
+                    warnings.simplefilter("ignore", DeprecationWarning)
+                    traced = torch.jit.trace(_Values(self.model, self.motions).eval(), (p[:1], g[:1]), check_trace=False)
+                    self._fn = torch.jit.freeze(traced)
+            parts = [self._fn(p[i:i + CHUNK], g[i:i + CHUNK]) for i in range(0, len(p), CHUNK)]
+        h, v, hn, vn = (torch.cat(x).numpy().astype(np.float64) for x in zip(*parts))
+        return CandidateValues(h, v, hn, vn, np.linalg.norm(np.asarray(goal, dtype=np.float64), axis=-1))
+
+
 def evaluate_candidates(model, points: np.ndarray, goal: np.ndarray, motions: torch.Tensor) -> CandidateValues:
-    """Inference form of `certificate_values` on numpy inputs: what the certificate evaluator runs."""
+    """One-off evaluation (eager torch, no compile step); loops should hold a `CandidateEvaluator`."""
     p = torch.as_tensor(np.asarray(points), dtype=torch.float32)
     g = torch.as_tensor(np.asarray(goal), dtype=torch.float32)
     with torch.inference_mode():
-        parts = [certificate_values(model, p[i:i + CHUNK], g[i:i + CHUNK], motions) for i in range(0, len(p), CHUNK)]
-    h, v, hn, vn = (torch.cat(x).numpy().astype(np.float64) for x in zip(*parts))
+        h, v, hn, vn = (x.numpy().astype(np.float64) for x in certificate_values(model, p, g, motions))
     return CandidateValues(h, v, hn, vn, np.linalg.norm(np.asarray(goal, dtype=np.float64), axis=-1))

@@ -14,7 +14,7 @@ import torch
 
 from locus_runtime.certificates import default_checkpoint, load_checkpoint
 from locus_runtime.controller import HybridController, HybridState
-from locus_runtime.lookahead import candidate_motions, evaluate_candidates
+from locus_runtime.lookahead import CandidateEvaluator, candidate_motions
 from locus_runtime.profiles import RobotProfile
 
 
@@ -48,7 +48,7 @@ class LocusPolicy:
             self.metadata = {}
         self.model = model
         self.controller = HybridController(profile)
-        self.motions = candidate_motions(profile.grid(), profile.control_dt)
+        self.evaluate = CandidateEvaluator(model, candidate_motions(profile.grid(), profile.control_dt))
         self.reset(1, 0)
 
     def reset(self, n: int, seed: int) -> None:
@@ -61,7 +61,7 @@ class LocusPolicy:
         return self.state.mode
 
     def act(self, obs: Observation, idx: np.ndarray) -> np.ndarray:
-        vals = evaluate_candidates(self.model, obs.points, obs.goal, self.motions)
+        vals = self.evaluate(obs.points, obs.goal)
         decision, sub = self.controller.select(vals, self.state.take(idx), self.rng)
         self.state.put(idx, sub)
         self.last = (vals, decision)

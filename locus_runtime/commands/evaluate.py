@@ -1,0 +1,112 @@
+"""`locus eval`: the batched benchmark — every controller on the same random environments."""
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+app = typer.Typer()
+
+# The paper's Fig. "generalization" and §V text (None: not reported).
+PAPER = {
+    "locus": {"safety_rate": 1.0, "goal_rate": 0.932, "mean_time_to_goal_s": 2.18, "decision_ms": 18.0},
+    "mpc": {"safety_rate": 0.996, "goal_rate": 0.904, "mean_time_to_goal_s": None, "decision_ms": 102.0},
+    "state_cbf": {"safety_rate": 0.626, "goal_rate": 0.546, "mean_time_to_goal_s": None, "decision_ms": None},
+    "ppo": {"safety_rate": None, "goal_rate": 0.5, "mean_time_to_goal_s": None, "decision_ms": None},
+}
+
+
+def _fmt(value, pct: bool = False, unit: str = "") -> str:
+    if value is None:
+        return "—"
+    return f"{100 * value:.1f}%" if pct else f"{value:.2f}{unit}"
+
+
+def markdown_table(results: dict) -> str:
+    """Our measured numbers beside the paper's (paper values in parentheses)."""
+    lines = ["| controller | safety | goal reached | time to goal | decision p50 / p99 | wall |",
+             "|---|---|---|---|---|---|"]
+    for name, r in results.items():
+        p = PAPER.get(name, {})
+        paper = lambda key, **kw: f" ({_fmt(p.get(key), **kw)})" if p else ""  # noqa: E731
+        lines.append(
+            f"| {name} | {_fmt(r['safety_rate'], pct=True)}{paper('safety_rate', pct=True)} "
+            f"| {_fmt(r['goal_rate'], pct=True)}{paper('goal_rate', pct=True)} "
+            f"| {_fmt(r['mean_time_to_goal_s'], unit=' s')}{paper('mean_time_to_goal_s', unit=' s')} "
+            f"| {r['decision_ms_p50']:.3f} / {r['decision_ms_p99']:.3f} ms{paper('decision_ms', unit=' ms')} "
+            f"| {r['wall_s']:.1f} s |")
+    return "\n".join(lines) + "\n\nPaper values in parentheses (500 environments, 10 s limit).\n"
+
+
+@app.command("eval")
+def evaluate(
+    controllers: str = typer.Option("locus", help="Comma-separated: locus, mpc, ppo, state_cbf, dwa."),
+    envs: int = typer.Option(500, help="Number of random environments."),
+    seed: int = typer.Option(0, help="Seed of the environments and of every controller's randomness."),
+    profile: str = typer.Option("paper", help="Robot profile (configs/robots/<name>.yaml)."),
+    checkpoint: Optional[Path] = typer.Option(None, help="LOCUS checkpoint (default: the shipped one)."),
+    scenario: Optional[list[Path]] = typer.Option(None, help="Scenario YAML(s) instead of random worlds."),
+    robot_radius: Optional[float] = typer.Option(None, help="Collision radius (default: the profile's)."),
+    json_path: Optional[Path] = typer.Option(None, "--json", help="Write results JSON here."),
+    figures: Optional[Path] = typer.Option(None, help="Write figures (PNG) and the table here."),
+    timing_samples: int = typer.Option(200, help="Single-robot decisions timed per controller."),
+    threads: int = typer.Option(2, help="Torch threads for the batched episodes (timing uses 1)."),
+    quick: bool = typer.Option(False, help="Smoke run: 10 environments, 20 timed decisions."),
+):
+    """Run every controller on the same environments (batched) and report safety, goal rate, timing."""
+    import numpy as np
+    import torch
+    from rich.console import Console
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from locus_runtime import plots
+    from locus_runtime.evaluation import run_episodes, sample_observations, time_decisions
+    from locus_runtime.policy import make_policy
+    from locus_runtime.profiles import load_profile
+    from locus_runtime.world import Worlds, load_scenario, paper_scenarios
+
+    console = Console()
+    if quick:
+        envs, timing_samples = 10, 20
+    prof = load_profile(profile)
+    names = [c.strip() for c in controllers.split(",") if c.strip()]
+    scenarios = [load_scenario(p) for p in scenario] if scenario else paper_scenarios(envs, seed, prof.world)
+    results, episodes = {}, {}
+    timing_obs = sample_observations(Worlds(scenarios), prof, timing_samples)
+    with Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total} steps"),
+                  TimeElapsedColumn(), console=console, transient=True) as bar:
+        for name in names:
+            policy = make_policy(name, prof, checkpoint if name == "locus" else None)
+            task = bar.add_task(f"{name}: {len(scenarios)} envs", total=int(round(prof.episode_s / prof.control_dt)))
+            torch.set_num_threads(threads)
+            start = time.perf_counter()
+            ep = run_episodes(policy, Worlds(scenarios), prof, seed=seed, robot_radius=robot_radius,
+                              progress=lambda k, n: bar.update(task, completed=k + 1))
+            wall = time.perf_counter() - start
+            bar.update(task, completed=bar.tasks[task].total)
+            torch.set_num_threads(1)
+            dt = time_decisions(policy, timing_obs) * 1e3
+            torch.set_num_threads(threads)
+            results[name] = {**ep.summary(), "decision_ms_p50": float(np.percentile(dt, 50)),
+                             "decision_ms_p99": float(np.percentile(dt, 99)), "wall_s": wall}
+            episodes[name] = ep
+    table = markdown_table(results)
+    print(table)
+    if json_path:
+        json_path.parent.mkdir(parents=True, exist_ok=True)
+        json_path.write_text(json.dumps(results, indent=2))
+        console.print(f"results → {json_path}")
+    if figures:
+        figures.mkdir(parents=True, exist_ok=True)
+        (figures / "table.md").write_text(table)
+        plots.bar_chart(figures / "bar_chart.png", results)
+        for name, ep in episodes.items():
+            plots.trajectory_grid(figures / f"trajectories_{name}.png", scenarios, ep, prof.goal_tolerance,
+                                  f"{name} — {prof.name}")
+        if len(episodes) > 1:
+            plots.controllers_in_one_world(figures / "all_controllers.png", scenarios[0], episodes, 0,
+                                           prof.goal_tolerance)
+        console.print(f"figures → {figures}")

@@ -1,0 +1,28 @@
+import numpy as np
+import pytest
+import torch
+
+from locus_runtime.certificates import Certificates, metadata_for, save_checkpoint
+from locus_runtime.profiles import load_profile
+
+
+@pytest.fixture(scope="session")
+def paper():
+    return load_profile("paper")
+
+
+@pytest.fixture(scope="session")
+def prior_checkpoint(tmp_path_factory, paper):
+    """A checkpoint whose learned terms are zero: h = d_c − min‖o‖, V = ρ² + ½(1 − cos φ)."""
+    model = Certificates(paper.collision_margin)
+    with torch.no_grad():
+        for p in list(model.cbf_head.parameters()) + list(model.clf_net.parameters()):
+            p.zero_()
+    path = tmp_path_factory.mktemp("ckpt") / "prior.pt"
+    save_checkpoint(path, model, metadata_for(paper, command="test prior", seed=0))
+    return path
+
+
+@pytest.fixture
+def rng():
+    return np.random.default_rng(0)

@@ -1,0 +1,145 @@
+import numpy as np
+import pytest
+import torch
+
+from locus_runtime.certificates import Certificates
+from locus_runtime.controller import EXPLORATORY, GOAL_SEEKING, HybridController, HybridState
+from locus_runtime.dynamics import arc_motion, goal_in_body, step
+from locus_runtime.lidar import scan_points
+from locus_runtime.lookahead import (CandidateEvaluator, CandidateValues, candidate_motions, certificate_values,
+                                     evaluate_candidates, inverse_transform)
+from locus_runtime.world import Worlds, paper_scenarios
+
+
+def test_arc_motion_matches_fine_integration(paper):
+    grid = paper.grid()
+    pose = np.zeros((len(grid), 3))
+    for _ in range(1000):  # Euler at 0.1 ms
+        pose[:, 0] += grid[:, 0] * np.cos(pose[:, 2]) * 1e-4
+        pose[:, 1] += grid[:, 0] * np.sin(pose[:, 2]) * 1e-4
+        pose[:, 2] += grid[:, 1] * 1e-4
+    exact = step(np.zeros((len(grid), 3)), grid, 0.1)
+    np.testing.assert_allclose(exact[:, :2], pose[:, :2], atol=2e-3)
+    np.testing.assert_allclose(np.cos(exact[:, 2] - pose[:, 2]), 1.0, atol=1e-6)
+
+
+def test_lookahead_predicts_the_simulated_step(paper):
+    """o' = T_u⁻¹ o: predicted points are the same world points seen from the simulated next pose."""
+    worlds = Worlds(paper_scenarios(4, 1, paper.world))
+    poses = worlds.starts
+    points = scan_points(worlds, poses, paper.lidar)
+    goal = goal_in_body(poses, worlds.goals)
+    motions = candidate_motions(paper.grid(), paper.control_dt)
+    pred = inverse_transform(torch.tensor(points), motions.double()).numpy()  # B, K, R, 2
+    pred_goal = inverse_transform(torch.tensor(goal[:, None]), motions.double()).numpy()[:, :, 0]
+    for k, u in enumerate(paper.grid()):
+        nxt = step(poses, np.repeat(u[None], len(poses), 0), paper.control_dt)
+        np.testing.assert_allclose(pred_goal[:, k], goal_in_body(nxt, worlds.goals), atol=1e-5)
+        c, s = np.cos(nxt[:, 2]), np.sin(nxt[:, 2])
+        world_pts = np.stack([nxt[:, None, 0] + c[:, None] * pred[:, k, :, 0] - s[:, None] * pred[:, k, :, 1],
+                              nxt[:, None, 1] + s[:, None] * pred[:, k, :, 0] + c[:, None] * pred[:, k, :, 1]], -1)
+        hit = np.linalg.norm(points, axis=-1) < paper.lidar.max_range - 1e-6
+        assert np.abs(worlds.clearance(world_pts)[hit]).max() < 1e-4  # still on obstacle surfaces
+        # sampled surface points can only overestimate the true distance to the nearest obstacle
+        true_clear = worlds.clearance(nxt[:, None, :2])[:, 0]
+        assert (np.linalg.norm(pred[:, k], axis=-1).min(-1) >= true_clear - 1e-6).all()
+
+
+def test_compiled_evaluator_equals_eager(paper):
+    torch.manual_seed(0)
+    model = Certificates(paper.collision_margin)
+    motions = candidate_motions(paper.grid(), paper.control_dt)
+    rng = np.random.default_rng(0)
+    pts, goal = rng.normal(size=(40, 32, 2)) * 3, rng.normal(size=(40, 2)) * 3
+    fast, eager = CandidateEvaluator(model, motions)(pts, goal), evaluate_candidates(model, pts, goal, motions)
+    for name in ("h", "V", "h_next", "V_next"):
+        np.testing.assert_allclose(getattr(fast, name), getattr(eager, name), rtol=1e-5, atol=1e-5)
+    # h of the lookahead equals h of explicitly transformed scans (the first-layer fold is exact)
+    with torch.no_grad():
+        p = torch.tensor(pts[:3], dtype=torch.float32)
+        explicit = model.h(inverse_transform(p, motions).reshape(-1, 32, 2)).reshape(3, -1)
+        folded = certificate_values(model, p, torch.tensor(goal[:3], dtype=torch.float32), motions)[2]
+    np.testing.assert_allclose(folded.numpy(), explicit.numpy(), atol=1e-5)
+
+
+def test_h_is_permutation_invariant():
+    torch.manual_seed(0)
+    model = Certificates(0.2)
+    pts = torch.randn(5, 32, 2)
+    perm = pts[:, torch.randperm(32)]
+    torch.testing.assert_close(model.h(pts), model.h(perm))
+
+
+def random_values(rng, b, k, rho=3.0):
+    h = rng.uniform(-1.5, 0.2, b)
+    return CandidateValues(h=h, V=rng.uniform(0.5, 5, b), h_next=h[:, None] + rng.normal(0, 0.4, (b, k)),
+                           V_next=rng.uniform(0.3, 6, (b, k)), rho=np.full(b, rho))
+
+
+@pytest.mark.parametrize("sampling", [True, False])
+def test_never_violates_cbf_when_a_feasible_candidate_exists(paper, sampling):
+    ctl = HybridController(paper)
+    ctl.cfg = type(ctl.cfg)(**{**ctl.cfg.__dict__, "explore_sampling": sampling})
+    rng = np.random.default_rng(0)
+    k = len(ctl.grid)
+    for trial in range(50):
+        vals = random_values(rng, 64, k)
+        state = HybridState(mode=rng.integers(0, 2, 64), h0=rng.uniform(-1.5, 0, 64), V0=rng.uniform(0.5, 6, 64))
+        dec, _ = ctl.select(vals, state, rng)
+        assert dec.cbf_ok[dec.cbf_feasible].all()
+        viol = ctl.cbf_violation(vals)
+        # with no feasible candidate the least-violating one is taken
+        none = ~dec.cbf_feasible
+        assert (viol[none, dec.index[none]] == viol[none].min(1)).all()
+
+
+def test_mode_switching_records_h0_v0_and_returns(paper):
+    ctl = HybridController(paper)
+    k = len(ctl.grid)
+    rng = np.random.default_rng(0)
+    # every candidate increases V: the CLF condition is infeasible → exploratory, with h0, V0 recorded
+    stuck = CandidateValues(h=np.array([-0.5]), V=np.array([2.0]), h_next=np.full((1, k), -0.45),
+                            V_next=np.full((1, k), 2.5), rho=np.array([2.0]))
+    dec, state = ctl.select(stuck, HybridState.initial(1), rng)
+    assert dec.mode[0] == EXPLORATORY and dec.switched[0]
+    assert state.h0[0] == -0.5 and state.V0[0] == 2.0
+    # still above α_V V0: stays exploratory
+    dec, state = ctl.select(stuck, state, rng)
+    assert dec.mode[0] == EXPLORATORY and not dec.switched[0]
+    # V fell below α_V V0 and a decreasing candidate exists → goal-seeking again
+    better = CandidateValues(h=np.array([-0.5]), V=np.array([1.5]), h_next=np.full((1, k), -0.5),
+                             V_next=np.linspace(1.0, 2.0, k)[None], rho=np.array([1.5]))
+    dec, state = ctl.select(better, state, rng)
+    expected = np.argmin(0.01 * np.linalg.norm(ctl.grid, axis=1) + better.V_next[0])  # λ1‖u‖ + λ2 V'
+    assert dec.mode[0] == GOAL_SEEKING and dec.index[0] == expected
+
+
+def test_exploration_samples_inside_the_band(paper):
+    ctl = HybridController(paper)
+    k = len(ctl.grid)
+    rng = np.random.default_rng(0)
+    h_next = np.full((1, k), -0.45)
+    h_next[0, :10] = -2.0  # outside the ε_h band around h0 = −0.5: probability zero
+    vals = CandidateValues(h=np.array([-0.5]), V=np.array([2.0]), h_next=h_next, V_next=np.full((1, k), 3.0),
+                           rho=np.array([2.0]))
+    state = HybridState(np.array([EXPLORATORY]), np.array([-0.5]), np.array([2.0]))
+    picks = {int(ctl.select(vals, state, rng)[0].index[0]) for _ in range(300)}
+    assert picks.isdisjoint(range(10)) and len(picks) > 20  # truly random over the allowed set
+
+
+def test_stops_at_goal(paper):
+    ctl = HybridController(paper)
+    vals = random_values(np.random.default_rng(0), 3, len(ctl.grid), rho=0.1)
+    dec, _ = ctl.select(vals, HybridState.initial(3), np.random.default_rng(0))
+    assert (dec.u == 0).all() and dec.at_goal.all() and (dec.index == -1).all()
+
+
+def test_grid_respects_profile_limits():
+    from locus_runtime.profiles import load_profile
+    for name in ("paper", "turtlebot3_burger", "turtlebot3_waffle_pi"):
+        prof = load_profile(name)
+        g = prof.grid()
+        assert len(g) == 72
+        assert g[:, 0].min() >= prof.v_min and g[:, 0].max() <= prof.v_max + 1e-6
+        assert np.abs(g[:, 1]).max() <= prof.omega_max + 1e-5
+        assert ((g == 0).all(1)).any()  # "stop" is a candidate
