@@ -1,17 +1,18 @@
-"""The `locus` command line: one typer app, command groups in `locus_runtime.commands`.
+"""The `locus` command line: one typer app; each command group lives in `locus_runtime.commands`.
 
 Heavy imports (torch, zenoh, cvxpy) happen inside commands so `locus --help` stays fast.
 """
 import typer
 
-from locus_runtime.commands import core
+from locus_runtime.commands import evaluate
 
 app = typer.Typer(
     help="LOCUS: certified-safe learned lidar navigation — train, verify, evaluate, run.",
     no_args_is_help=True,
     pretty_exceptions_show_locals=False,
 )
-app.add_typer(core.app)
+for group in (evaluate,):
+    app.add_typer(group.app)
 
 
 def main() -> None:
