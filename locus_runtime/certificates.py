@@ -16,6 +16,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from locus_runtime.config import ConfigError
 from locus_runtime.profiles import RobotProfile
 
 HIDDEN = 48
@@ -94,7 +95,7 @@ class StateCertificates(nn.Module):
     V = Certificates.V
 
 
-class CheckpointMismatch(ValueError):
+class CheckpointMismatch(ConfigError):
     """A checkpoint was trained for a different configuration than the one asked to use it."""
 
 
@@ -124,8 +125,11 @@ def check_compatible(meta: dict, profile: RobotProfile, source: str = "checkpoin
     for key in CHECKED_KEYS:
         if not math.isclose(float(meta[key]), float(want[key]), rel_tol=1e-6, abs_tol=1e-9):
             bad.append(f"{key}: checkpoint {meta[key]} vs profile {want[key]}")
-    if not np.allclose(np.asarray(meta["grid"]), np.asarray(want["grid"]), atol=1e-6):
-        bad.append(f"grid: checkpoint has {len(meta['grid'])} candidates, profile {len(want['grid'])} (or other values)")
+    grid_ckpt, grid_prof = np.asarray(meta["grid"]), np.asarray(want["grid"])
+    if grid_ckpt.shape != grid_prof.shape:
+        bad.append(f"grid: checkpoint has {len(grid_ckpt)} candidates, profile {len(grid_prof)}")
+    elif not np.allclose(grid_ckpt, grid_prof, atol=1e-6):
+        bad.append(f"grid: candidate inputs differ by up to {np.abs(grid_ckpt - grid_prof).max():.3g}")
     if bad:
         raise CheckpointMismatch(
             f"{source} was trained for profile {meta['profile']!r} and does not match profile "
