@@ -130,7 +130,7 @@ class Publisher:
 
     @property
     def matched(self) -> bool:
-        return bool(self._pub.matching_status)
+        return bool(self._pub.matching_status.matching)  # MatchingStatus itself is always truthy
 
     def wait_matched(self, timeout: float) -> bool:
         """Wait until a subscriber matches (pitfall: the first put after declare can be lost)."""
