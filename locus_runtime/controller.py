@@ -8,7 +8,7 @@ a violating candidate is chosen only when none satisfies it (and the decision sa
 Goal-seeking: argmin λ1‖u‖ + λ2(V' − α_V V) + λ3[h' − (1 − α_h)h]₊ over the CBF-feasible set
 (`clf_term: leaky` uses the paper's λ2[V' − α_V V]₊);
 if the chosen input violates the CLF condition, switch to exploratory with h_0 = h, V_0 = V.
-Exploratory: sample from Pr(u) ∝ exp(−(λ1[h' − (1−α_h)h]₊ + λ2[|h' − h_0| − ε_h]₊ + λ3 v²)),
+Exploratory: sample from Pr(u) ∝ exp(−(λ1[h' − (1−α_h)h]₊ + λ2[|h' − h_0| − ε_h]₊ + λ3 v² + λ4 (ω/ω_max)²)),
 zero where the CBF condition fails or |h' − h_0| ≥ ε_h; back to goal-seeking once V < α_V V_0.
 """
 from __future__ import annotations
@@ -79,8 +79,9 @@ class HybridController:
         """Unnormalised log-probabilities; −inf where the paper's distribution is zero."""
         l1, l2, l3 = self.cfg.explore_lambdas
         band = np.abs(vals.h_next - h0[:, None]) - self.cfg.eps_h
+        turn = (self.grid[None, :, 1] / self.profile.omega_max) ** 2
         energy = (l1 * leaky_relu(cbf_viol, self.cfg.leak) + l2 * leaky_relu(band, self.cfg.leak)
-                  + l3 * self.grid[None, :, 0] ** 2)
+                  + l3 * self.grid[None, :, 0] ** 2 + self.cfg.explore_turn_penalty * turn)
         return np.where((cbf_viol <= 0) & (band < 0), -energy, -np.inf)
 
     def select(self, vals: CandidateValues, state: HybridState, rng: np.random.Generator) -> tuple[Decision, HybridState]:

@@ -77,6 +77,10 @@ class ControllerConfig:
     # as the paper writes it, which with λ1‖u‖ picks the slowest input that satisfies the CLF
     clf_term: Literal["linear", "leaky"] = "linear"
     explore_lambdas: tuple[float, float, float] = (1e3, 1e3, -0.1)  # CBF, band, v^2
+    # λ4 (ω/ω_max)² in the exploratory energy (0 = the paper). With ω up to ±6π every step can turn
+    # 108°, so the paper's near-uniform sampling is a slow diffusion; penalising turns makes the walk
+    # persistent (straight runs, turning where the CBF/band forbids straight): see README.
+    explore_turn_penalty: float = 10.0
     explore_sampling: bool = True  # sample the exploratory distribution (False: argmax, as the code)
     leak: float = 0.001  # [x]_+ = max(x, leak * x)
 

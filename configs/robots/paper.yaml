@@ -40,4 +40,5 @@ controller:
   goal_lambdas: [0.01, 1.0, 1000.0]
   clf_term: linear
   explore_lambdas: [1000.0, 1000.0, -0.1]
+  explore_turn_penalty: 10.0
   explore_sampling: true
