@@ -170,8 +170,9 @@ class Bus:
         return topic_key(self.robot, topic)
 
     def publisher(self, topic: str, typename: str | None = None, *, block: bool = False,
-                  express: bool = False) -> Publisher:
-        """Publisher for `topic` (type from TOPICS unless given). `block`: never drop under congestion."""
+                  express: bool = True) -> Publisher:
+        """Publisher for `topic` (type from TOPICS unless given). `block`: never drop under congestion;
+        `express` (default): send at once instead of batching (batching adds up to 1 ms per hop)."""
         z = self._zenoh
         typename = typename or TOPICS[topic]
         pub = self.session.declare_publisher(

@@ -85,7 +85,8 @@ float64 right_position
 float64 left_velocity
 float64 right_velocity
 """,
-    # What the motor bridge holds: wheel speeds sent to the backend and why (estop / watchdog).
+    # What the motor bridge holds: wheel speeds sent to the backend and why (estop / watchdog);
+    # source_stamp is the stamp of the scan the command derives from, source_age_ms its age (wall).
     "locus_msgs/msg/WheelCommand": """\
 std_msgs/Header header
 float64 v
@@ -95,6 +96,7 @@ float64 right_velocity
 bool estop
 bool watchdog
 bool limited
+builtin_interfaces/Time source_stamp
 float64 source_age_ms
 """,
     # Range and bearing to the goal in the robot frame, from odometry.
@@ -291,7 +293,7 @@ def make(typename: str, t: float, frame_id: str = "", **fields):
     cls = msg_class(typename)
     for key, value in list(fields.items()):
         if isinstance(value, (list, tuple, np.ndarray)):
-            fields[key] = np.asarray(value, dtype=np.float64)
+            fields[key] = np.ascontiguousarray(value, dtype=np.float64)
     return cls(header=header(t, frame_id), **fields)
 
 

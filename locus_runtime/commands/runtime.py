@@ -1,0 +1,271 @@
+"""Runtime commands: `locus sim`, `locus launch`, `locus topic list|echo|hz`, `locus nodes`, `locus goal`,
+and `locus bench latency`.
+"""
+from __future__ import annotations
+
+import json
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from locus_runtime.commands.bench import bench_app
+
+app = typer.Typer()
+topic_app = typer.Typer(help="Inspect the topics of a running robot.", no_args_is_help=True)
+app.add_typer(topic_app, name="topic")
+
+DEFAULT_GRAPH = "configs/sim.yaml"
+
+
+def _bus(robot: Optional[str], endpoint: Optional[str]):
+    from locus_runtime.bus import Bus  # noqa: PLC0415
+    from locus_runtime.sim_session import find_endpoint  # noqa: PLC0415
+
+    if endpoint is None:
+        robot, endpoint = find_endpoint(robot)
+    return Bus(robot or "sim", endpoint)
+
+
+RobotOpt = typer.Option(None, "--robot", help="robot namespace (default: the most recently launched graph)")
+EndpointOpt = typer.Option(None, "--endpoint", help="router endpoint tcp/host:port (default: from the running graph)")
+
+
+@app.command()
+def sim(
+    scenario: Optional[str] = typer.Option(None, help="scenario name in configs/scenarios/ or a YAML path"),
+    checkpoint: Optional[Path] = typer.Option(None, help="certificates checkpoint (default: the profile's shipped one)"),
+    json_path: Optional[Path] = typer.Option(None, "--json", help="outcome JSON path (default: in the run folder)"),
+    png: Optional[Path] = typer.Option(None, help="trajectory PNG path (default: in the run folder)"),
+    timeout: Optional[float] = typer.Option(None, help="sim-time limit in s (default: the profile's episode length)"),
+    speed: Optional[float] = typer.Option(None, help="sim speed relative to real time (sim clock all nodes follow)"),
+    graph: Path = typer.Option(Path(DEFAULT_GRAPH), help="graph YAML"),
+    out: Optional[Path] = typer.Option(None, help="run folder (default: runs/sim/<scenario>-<time>)"),
+    headless: bool = typer.Option(False, help="no live status line: plain progress lines (for CI / logs)"),
+    verbose: bool = typer.Option(False, "-v", "--verbose", help="stream every node's log lines"),
+):
+    """Drive the simulated robot to its goal across the real node processes; print and save the outcome."""
+    from rich.console import Console  # noqa: PLC0415
+
+    from locus_runtime.certificates import default_checkpoint  # noqa: PLC0415
+    from locus_runtime.launcher import REPO_ROOT  # noqa: PLC0415
+    from locus_runtime.node import load_graph  # noqa: PLC0415
+    from locus_runtime.profiles import load_profile  # noqa: PLC0415
+    from locus_runtime.sim_session import run_sim, save_outcome  # noqa: PLC0415
+    from locus_runtime.world import load_scenario  # noqa: PLC0415
+
+    g = load_graph(graph if graph.is_absolute() or graph.exists() else REPO_ROOT / graph)
+    changes = {}
+    if scenario:
+        changes["scenario"] = scenario
+    if checkpoint:
+        changes["checkpoint"] = str(checkpoint.resolve())
+    if speed:
+        changes["speed"] = speed
+    g = g.replace(**changes)
+    profile = load_profile(g.profile)
+    ckpt = Path(g.checkpoint) if g.checkpoint else default_checkpoint(profile.name)
+    if not ckpt.is_file():
+        raise FileNotFoundError(f"checkpoint {ckpt} does not exist (train one with `locus train --profile "
+                                f"{profile.name}` or pass --checkpoint)")
+    sc = load_scenario(g.scenario)
+    run_dir = out or Path("runs") / "sim" / f"{sc.name}-{time.strftime('%Y%m%d-%H%M%S')}"
+    run_dir.mkdir(parents=True, exist_ok=True)
+    console = Console(stderr=True)
+    log_file = (run_dir / "nodes.log").open("w")
+
+    def sink(line: str) -> None:
+        log_file.write(line + "\n")
+        if verbose or " ERROR " in line or "[launcher]" in line:
+            console.print(line, markup=False, highlight=False)
+
+    limit = timeout or profile.episode_s
+    console.print(f"locus sim: profile {profile.name}, scenario {sc.name}, checkpoint {ckpt}, speed {g.speed}×, "
+                  f"limit {limit} s sim time; logs in {run_dir / 'nodes.log'}", highlight=False)
+    if headless or not console.is_terminal:
+        last = [0.0]
+
+        def show(line: str) -> None:
+            if time.monotonic() - last[0] >= 1.0:
+                last[0] = time.monotonic()
+                console.print(line, highlight=False)
+        outcome = run_sim(g, limit, run_dir, sink=sink, on_status=show)
+    else:
+        from rich.live import Live  # noqa: PLC0415
+
+        with Live(console=console, refresh_per_second=8, transient=False) as live:
+            outcome = run_sim(g, limit, run_dir, sink=sink, on_status=lambda s: live.update(s))
+    log_file.close()
+    json_out = json_path or run_dir / "outcome.json"
+    png_out = png or run_dir / "trajectory.png"
+    save_outcome(outcome, json_out, png_out, sc, profile.goal_tolerance)
+    verdict = ("[red]COLLIDED[/red]" if outcome.collided else "[green]REACHED[/green]" if outcome.reached
+               else f"[yellow]NOT REACHED ({outcome.end_reason})[/yellow]")
+    when = f" in {outcome.time_s:.2f} s" if outcome.reached else ""
+    console.print(f"{verdict}{when} — min clearance {outcome.min_clearance_m:.3f} m, "
+                  f"{outcome.mode_switches} mode switches, {outcome.wall_s:.1f} s wall")
+    console.print(f"outcome {json_out}\ntrajectory {png_out}", highlight=False)
+    print(json.dumps(outcome.summary()))
+    raise typer.Exit(0 if outcome.reached and not outcome.collided else 1)
+
+
+@app.command()
+def launch(
+    graph: Path = typer.Argument(..., help="graph YAML (configs/sim.yaml, configs/turtlebot3_burger.yaml, …)"),
+    out: Optional[Path] = typer.Option(None, help="run folder for the resolved graph (default: a temp folder)"),
+):
+    """Start the router and every node of GRAPH, stream their logs; Ctrl-C stops everything cleanly."""
+    from locus_runtime.launcher import Launcher  # noqa: PLC0415
+    from locus_runtime.node import load_graph  # noqa: PLC0415
+    from locus_runtime.sim_session import write_endpoint  # noqa: PLC0415
+
+    g = load_graph(graph)
+    launcher = Launcher(g, run_dir=out)
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    launcher.start()
+    write_endpoint(g.robot, launcher.endpoint)
+    print(f"[launcher] robot {g.robot} on {launcher.endpoint}; pids {launcher.pids()}; Ctrl-C to stop",
+          file=sys.stderr, flush=True)
+    try:
+        while not stop.wait(0.2):
+            launcher.dead()  # reports each node that exits, with its code
+            if all(p.popen.poll() is not None for p in launcher.procs if p.name != "router"):
+                print("[launcher] every node has exited", file=sys.stderr)
+                break
+    finally:
+        codes = launcher.stop()
+        print(f"[launcher] stopped: {codes}", file=sys.stderr, flush=True)
+
+
+@topic_app.command("list")
+def topic_list(duration: float = typer.Option(2.0, help="seconds to listen"), robot: Optional[str] = RobotOpt,
+               endpoint: Optional[str] = EndpointOpt):
+    """Topics seen on the bus during DURATION: key, type, messages, rate."""
+    seen: dict[str, list] = {}
+    lock = threading.Lock()
+
+    def on(raw):
+        with lock:
+            entry = seen.setdefault(raw.key, [raw.typename, 0])
+            entry[1] += 1
+
+    with _bus(robot, endpoint) as bus:
+        bus.subscribe_key(f"locus/{bus.robot}/**", on)
+        time.sleep(duration)
+    for key in sorted(seen):
+        typename, n = seen[key]
+        print(f"{key:40s} {typename or '?':36s} {n:6d} msgs {n / duration:8.1f} Hz")
+
+
+@topic_app.command("echo")
+def topic_echo(topic: str = typer.Argument(..., help="topic (scan, odom, mode, …) or a full key"),
+               count: int = typer.Option(0, help="stop after N messages (0: until Ctrl-C)"),
+               robot: Optional[str] = RobotOpt, endpoint: Optional[str] = EndpointOpt):
+    """Print decoded messages of TOPIC as JSON lines."""
+    from locus_runtime import messages  # noqa: PLC0415
+
+    done = threading.Event()
+    n = [0]
+
+    def on(raw):
+        if done.is_set():
+            return
+        try:
+            body = messages.to_plain(raw.decode())
+        except ValueError as exc:
+            body = {"malformed": str(exc)}
+        print(json.dumps({"key": raw.key, "type": raw.typename, "msg": body}), flush=True)
+        n[0] += 1
+        if count and n[0] >= count:
+            done.set()
+
+    with _bus(robot, endpoint) as bus:
+        bus.subscribe_key(topic if "/" in topic else bus.key(topic), on)
+        try:
+            while not done.wait(0.1):
+                pass
+        except KeyboardInterrupt:
+            pass
+
+
+@topic_app.command("hz")
+def topic_hz(topic: str = typer.Argument(...), window: float = typer.Option(1.0, help="seconds per report"),
+             reports: int = typer.Option(0, help="stop after N reports (0: until Ctrl-C)"),
+             robot: Optional[str] = RobotOpt, endpoint: Optional[str] = EndpointOpt):
+    """Message rate of TOPIC (mean, min/max interval) per window."""
+    stamps: list[int] = []
+    lock = threading.Lock()
+
+    def on(raw):
+        with lock:
+            stamps.append(raw.recv_ns)
+
+    with _bus(robot, endpoint) as bus:
+        bus.subscribe_key(topic if "/" in topic else bus.key(topic), on)
+        k = 0
+        try:
+            while not reports or k < reports:
+                time.sleep(window)
+                with lock:
+                    got, stamps[:] = list(stamps), []
+                k += 1
+                if len(got) < 2:
+                    print(f"{topic}: {len(got)} msgs in {window:.1f} s", flush=True)
+                    continue
+                dt = [(b - a) / 1e9 for a, b in zip(got[:-1], got[1:])]
+                print(f"{topic}: {len(got) / window:8.2f} Hz  interval min {min(dt) * 1e3:.1f} ms "
+                      f"max {max(dt) * 1e3:.1f} ms", flush=True)
+        except KeyboardInterrupt:
+            pass
+
+
+@app.command()
+def nodes(robot: Optional[str] = RobotOpt, endpoint: Optional[str] = EndpointOpt):
+    """Nodes alive on the bus (from their liveliness tokens)."""
+    with _bus(robot, endpoint) as bus:
+        alive = bus.alive_nodes()
+    for name in alive:
+        print(name)
+    if not alive:
+        print("no nodes alive", file=sys.stderr)
+
+
+@app.command()
+def goal(x: float, y: float, yaw: float = typer.Option(0.0, help="goal heading (unused by LOCUS)"),
+         robot: Optional[str] = RobotOpt, endpoint: Optional[str] = EndpointOpt):
+    """Send a new goal (odom frame) to a running robot."""
+    from locus_runtime import messages as m  # noqa: PLC0415
+
+    with _bus(robot, endpoint) as bus:
+        pub = bus.publisher("goal", block=True)
+        if not pub.wait_matched(3.0):
+            typer.secho("no subscriber for the goal (is odometry running?)", fg="red", err=True)
+            raise typer.Exit(1)
+        pub.put(m.pose_stamped(time.time(), x, y, yaw))
+        time.sleep(0.2)  # let the sample leave before the session closes
+    print(f"goal ({x}, {y}) sent to {bus.key('goal')}")
+
+
+@bench_app.command("latency")
+def bench_latency(
+    samples: int = typer.Option(300, help="scans to time"),
+    rate: float = typer.Option(10.0, help="scan rate (Hz)"),
+    checkpoint: Optional[Path] = typer.Option(None, help="checkpoint (default: the shipped one, else untrained weights)"),
+    json_path: Optional[Path] = typer.Option(None, "--json", help="write the numbers as JSON"),
+):
+    """Scan published → motor bridge holding the resulting command, across the real processes."""
+    from tools.bench_latency import run  # noqa: PLC0415
+
+    result = run(samples=samples, rate_hz=rate, checkpoint=checkpoint)
+    print(json.dumps({k: v for k, v in result.items() if k != "all_ms"}, indent=2))
+    if json_path:
+        json_path.parent.mkdir(parents=True, exist_ok=True)
+        json_path.write_text(json.dumps(result, indent=2))
+    if not result["samples"]:
+        raise typer.Exit(1)

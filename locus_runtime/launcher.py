@@ -1,0 +1,182 @@
+"""Launcher: the router and every node of a graph as fresh processes, their logs, and a clean stop.
+
+Nodes are started with subprocess (fork + exec: nothing of the launcher's state, Zenoh included, is
+inherited — REFERENCE §4 pitfall 2) in their own process group, after the router accepts
+connections. Each child asks the kernel to SIGTERM it if the launcher dies (`node.die_with_parent`),
+so even a SIGKILLed launcher leaves no orphans. `stop()` sends SIGTERM (nodes close their Zenoh
+sessions), waits, then SIGKILLs stragglers — children first, the router last.
+"""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+from locus_runtime.node import PARENT_ENV, BusConfig, GraphConfig, graph_to_yaml, validate_graph
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+
+
+def free_port(host: str = "127.0.0.1") -> int:
+    with socket.socket() as s:
+        s.bind((host, 0))
+        return s.getsockname()[1]
+
+
+def resolve_endpoint(endpoint: str) -> str:
+    """tcp/host:0 → tcp/host:<a free port>."""
+    host, port = endpoint[4:].rsplit(":", 1)
+    if int(port) == 0:
+        port = str(free_port(host))
+    return f"tcp/{host}:{port}"
+
+
+def wait_port(endpoint: str, timeout: float) -> bool:
+    host, port = endpoint[4:].rsplit(":", 1)
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        try:
+            with socket.create_connection((host, int(port)), timeout=0.2):
+                return True
+        except OSError:
+            time.sleep(0.02)
+    return False
+
+
+def format_line(name: str, line: str) -> str:
+    """A node's JSON log line → `[name] event key=value …` (non-JSON lines pass through)."""
+    try:
+        rec = json.loads(line)
+    except ValueError:
+        return f"[{name}] {line}"
+    if not isinstance(rec, dict):
+        return f"[{name}] {line}"
+    level = rec.pop("level", "info")
+    event = rec.pop("event", "")
+    rec.pop("node", None)
+    rec.pop("t", None)
+    extra = " ".join(f"{k}={v}" for k, v in rec.items())
+    tag = "" if level == "info" else f"{level.upper()} "
+    return f"[{name}] {tag}{event} {extra}".rstrip()
+
+
+@dataclass
+class Proc:
+    name: str
+    popen: subprocess.Popen
+    tail: deque = field(default_factory=lambda: deque(maxlen=40))
+    reader: threading.Thread | None = None
+    reported: bool = False
+
+    @property
+    def pid(self) -> int:
+        return self.popen.pid
+
+
+class Launcher:
+    """Start / watch / stop one graph. `sink(line)` receives every prefixed log line."""
+
+    def __init__(self, graph: GraphConfig, sink: Callable[[str], None] | None = None, run_dir: str | Path | None = None,
+                 python: str = sys.executable):
+        validate_graph(graph)
+        endpoint = resolve_endpoint(graph.bus.endpoint)
+        self.graph = graph.replace(bus=BusConfig(endpoint, graph.bus.router_config, graph.bus.client_config))
+        self.sink = sink or (lambda line: print(line, file=sys.stderr, flush=True))
+        self.run_dir = Path(run_dir) if run_dir else Path(tempfile.mkdtemp(prefix="locus-run-"))
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        self.graph_path = self.run_dir / "graph.yaml"
+        self.python = python
+        self.procs: list[Proc] = []
+        self.lines: deque[str] = deque(maxlen=2000)
+
+    @property
+    def endpoint(self) -> str:
+        return self.graph.bus.endpoint
+
+    def _spawn(self, name: str, args: list[str]) -> Proc:
+        env = dict(os.environ, **{PARENT_ENV: str(os.getpid()), "PYTHONUNBUFFERED": "1"})
+        env["PYTHONPATH"] = os.pathsep.join([str(REPO_ROOT)] + [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p])
+        popen = subprocess.Popen([self.python, *args], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env,
+                                 cwd=str(REPO_ROOT), start_new_session=True, text=True, bufsize=1)
+        proc = Proc(name, popen)
+        proc.reader = threading.Thread(target=self._pump, args=(proc,), daemon=True)
+        proc.reader.start()
+        self.procs.append(proc)
+        return proc
+
+    def _pump(self, proc: Proc) -> None:
+        for line in proc.popen.stdout:
+            line = line.rstrip("\n")
+            proc.tail.append(line)
+            formatted = format_line(proc.name, line)
+            self.lines.append(formatted)
+            self.sink(formatted)
+
+    def start(self, timeout: float = 20.0) -> None:
+        """Router first (wait until it accepts), then every node in graph order."""
+        self.graph_path.write_text(graph_to_yaml(self.graph))
+        router_args = ["-m", "nodes.router", "--endpoint", self.endpoint]
+        if self.graph.bus.router_config:
+            router_args += ["--config", self.graph.bus.router_config]
+        self._spawn("router", router_args)
+        if not wait_port(self.endpoint, timeout):
+            self.stop()
+            raise RuntimeError(f"the Zenoh router did not listen on {self.endpoint} within {timeout} s:\n"
+                               + "\n".join(self.procs[0].tail))
+        for name in self.graph.nodes:
+            self._spawn(name, ["-m", self.graph.module_of(name), "--config", str(self.graph_path), "--name", name])
+
+    def dead(self) -> list[Proc]:
+        """Processes that exited (each reported once through the sink)."""
+        out = []
+        for proc in self.procs:
+            if proc.popen.poll() is not None:
+                out.append(proc)
+                if not proc.reported:
+                    proc.reported = True
+                    self.sink(f"[launcher] {proc.name} (pid {proc.pid}) exited with code {proc.popen.returncode}")
+        return out
+
+    def stop(self, timeout: float = 5.0) -> dict[str, int]:
+        """SIGTERM the nodes, then the router; SIGKILL whatever is left after `timeout`. Returns exit codes."""
+        nodes = [p for p in self.procs if p.name != "router"]
+        routers = [p for p in self.procs if p.name == "router"]
+        for group in (nodes, routers):
+            for proc in group:
+                if proc.popen.poll() is None:
+                    try:
+                        proc.popen.send_signal(signal.SIGTERM)
+                    except ProcessLookupError:
+                        pass
+            deadline = time.monotonic() + timeout
+            for proc in group:
+                try:
+                    proc.popen.wait(max(0.0, deadline - time.monotonic()))
+                except subprocess.TimeoutExpired:
+                    self.sink(f"[launcher] {proc.name} (pid {proc.pid}) ignored SIGTERM; killing")
+                    proc.popen.kill()
+                    proc.popen.wait()
+        for proc in self.procs:
+            if proc.reader is not None:
+                proc.reader.join(timeout=1.0)
+        return {p.name: p.popen.returncode for p in self.procs}
+
+    def pids(self) -> dict[str, int]:
+        return {p.name: p.pid for p in self.procs}
+
+    def __enter__(self) -> "Launcher":
+        self.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop()

@@ -1,0 +1,342 @@
+"""Node base: graph config, clock, counted/validated subscriptions, liveliness, clean shutdown.
+
+Every process in `nodes/` is a `Node` subclass run with `python -m nodes.<name> --config GRAPH.yaml`.
+The base gives it: its parameters from the graph YAML validated into the node's `Params` dataclass
+(a bad key fails naming `nodes.<name>.params.<key>`), the robot profile, a Zenoh session that is
+always closed, a liveliness token declared once the node is ready, JSON log lines on stderr,
+SIGINT/SIGTERM → clean stop, and per-topic counters of received / malformed / dropped messages.
+A malformed payload is dropped with a logged reason, never a crash.
+
+Time: with `use_sim_time` every node follows the simulator's published `clock` (so `--speed X`
+runs the whole graph faster than real time); otherwise wall time.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import importlib
+import json
+import signal
+import sys
+import threading
+import time
+from collections import defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+from locus_runtime import messages
+from locus_runtime.bus import TOPICS, Bus, RawSample
+from locus_runtime.config import CONFIG_DIR, ConfigError, from_dict, load_yaml, to_dict
+
+
+@dataclass(frozen=True)
+class BusConfig:
+    endpoint: str = "tcp/127.0.0.1:0"  # port 0: the launcher picks a free port
+    router_config: str | None = None  # JSON5 file; default configs/zenoh/router.json5
+    client_config: str | None = None  # default configs/zenoh/client.json5
+
+    def __post_init__(self):
+        if not self.endpoint.startswith("tcp/") or ":" not in self.endpoint[4:]:
+            raise ConfigError(f"endpoint: expected tcp/<host>:<port>, got {self.endpoint!r}")
+
+
+@dataclass(frozen=True)
+class NodeSpec:
+    module: str = ""  # default nodes.<name>
+    required: bool = True  # the fault monitor raises a fault (and e-stop) when it vanishes
+    params: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class GraphConfig:
+    """A launch graph (`configs/sim.yaml`, `configs/turtlebot3_*.yaml`)."""
+
+    robot: str
+    profile: str
+    nodes: dict[str, NodeSpec]
+    description: str = ""
+    bus: BusConfig = field(default_factory=BusConfig)
+    use_sim_time: bool = False
+    speed: float = 1.0  # simulator pace relative to real time
+    scenario: str | None = None  # simulated world (configs/scenarios/<name>.yaml or a path)
+    checkpoint: str | None = None  # default: the profile's shipped checkpoint
+
+    def __post_init__(self):
+        if not self.robot.replace("_", "").replace("-", "").isalnum():
+            raise ConfigError(f"robot: must be a plain name usable in a key expression, got {self.robot!r}")
+        if self.speed <= 0:
+            raise ConfigError("speed: must be positive")
+        if not self.nodes:
+            raise ConfigError("nodes: a graph needs at least one node")
+
+    def module_of(self, name: str) -> str:
+        return self.nodes[name].module or f"nodes.{name}"
+
+    def replace(self, **changes) -> "GraphConfig":
+        return dataclasses.replace(self, **changes)
+
+
+def load_graph(path: str | Path) -> GraphConfig:
+    """Load and validate a graph YAML (a bare name is looked up in configs/)."""
+    path = Path(path)
+    if not path.suffix:
+        path = CONFIG_DIR / f"{path}.yaml"
+    return graph_from_dict(load_yaml(path), str(path))
+
+
+def graph_from_dict(data: dict, source: str = "graph") -> GraphConfig:
+    try:
+        graph = from_dict(GraphConfig, data)
+    except ConfigError as exc:
+        raise ConfigError(f"{source}: {exc}") from exc
+    from locus_runtime.profiles import load_profile  # noqa: PLC0415
+
+    try:
+        load_profile(graph.profile)
+    except ConfigError as exc:
+        raise ConfigError(f"{source}: profile: {exc}") from exc
+    return graph
+
+
+def node_class(graph: GraphConfig, name: str) -> type["Node"]:
+    """Import the node's module and return its `NODE` class (ConfigError naming the key if absent)."""
+    module = graph.module_of(name)
+    try:
+        mod = importlib.import_module(module)
+    except ModuleNotFoundError as exc:
+        raise ConfigError(f"nodes.{name}.module: no module {module!r} ({exc})") from exc
+    cls = getattr(mod, "NODE", None)
+    if cls is None:
+        raise ConfigError(f"nodes.{name}.module: {module} defines no NODE class")
+    return cls
+
+
+def node_params(graph: GraphConfig, name: str, cls: type["Node"] | None = None):
+    cls = cls or node_class(graph, name)
+    return from_dict(cls.Params, graph.nodes[name].params, f"nodes.{name}.params")
+
+
+def validate_graph(graph: GraphConfig) -> None:
+    """Check every node's module and parameters before anything is started."""
+    for name in graph.nodes:
+        node_params(graph, name)
+
+
+def graph_to_yaml(graph: GraphConfig) -> str:
+    import yaml  # noqa: PLC0415
+
+    return yaml.safe_dump(to_dict(graph), sort_keys=False)
+
+
+class Clock:
+    """Wall time, or the simulator's `clock` topic when the graph uses sim time."""
+
+    def __init__(self, bus: Bus | None, use_sim_time: bool):
+        self.sim = use_sim_time
+        self._t = 0.0
+        self._started = False
+        self._cond = threading.Condition()
+        if use_sim_time and bus is not None:
+            bus.subscribe("clock", self._on_clock)
+
+    def _on_clock(self, raw: RawSample) -> None:
+        try:
+            t = messages.stamp_seconds(raw.decode("rosgraph_msgs/msg/Clock").clock)
+        except messages.DecodeError:
+            return
+        self.set(t)
+
+    def set(self, t: float) -> None:
+        """Advance sim time (the simulator's own clock, or a received `clock` sample)."""
+        with self._cond:
+            if t >= self._t:
+                self._t = t
+                self._started = True
+                self._cond.notify_all()
+
+    def now(self) -> float:
+        return self._t if self.sim else time.time()
+
+    @property
+    def started(self) -> bool:
+        return self._started or not self.sim
+
+    def wait_until(self, t: float, stop: threading.Event) -> bool:
+        """Block until clock time t (False if stopped first). Sim time waits on clock updates."""
+        if not self.sim:
+            while not stop.is_set():
+                left = t - time.time()
+                if left <= 0:
+                    return True
+                stop.wait(min(left, 0.05))
+            return False
+        with self._cond:
+            while not stop.is_set():
+                if self._started and self._t >= t:
+                    return True
+                self._cond.wait(0.05)
+        return False
+
+
+class Counters:
+    """received / malformed / dropped per topic, for the shutdown log and tests."""
+
+    def __init__(self):
+        self.data: dict[str, dict[str, int]] = defaultdict(lambda: {"received": 0, "malformed": 0, "dropped": 0})
+        self.lock = threading.Lock()
+
+    def add(self, topic: str, what: str) -> None:
+        with self.lock:
+            self.data[topic][what] += 1
+
+    def snapshot(self) -> dict:
+        with self.lock:
+            return {k: dict(v) for k, v in self.data.items()}
+
+
+@dataclass(frozen=True)
+class NoParams:
+    """For nodes without parameters: any key in the graph is an error."""
+
+
+PARENT_ENV = "LOCUS_PARENT_PID"
+
+
+def die_with_parent() -> None:
+    """Ask Linux to SIGTERM this process when the launcher dies (no orphans even after SIGKILL)."""
+    import ctypes  # noqa: PLC0415
+    import os  # noqa: PLC0415
+
+    parent = os.environ.get(PARENT_ENV)
+    if not parent or not sys.platform.startswith("linux"):
+        return
+    try:
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except OSError:
+        return
+    if os.getppid() != int(parent):  # the launcher died before prctl took effect
+        os.kill(os.getpid(), signal.SIGTERM)
+
+
+class Node:
+    """Base of every LOCUS process. Subclasses set `Params`, override `setup` and optionally `tick`."""
+
+    Params: type = NoParams
+    rate_hz: float = 0.0  # > 0: `tick()` runs periodically on the node's clock
+
+    def __init__(self, graph: GraphConfig, name: str, endpoint: str | None = None):
+        from locus_runtime.profiles import load_profile  # noqa: PLC0415
+
+        self.graph = graph
+        self.name = name
+        self.params = node_params(graph, name, type(self))
+        self.profile = load_profile(graph.profile)
+        self.stop_event = threading.Event()
+        self.counters = Counters()
+        self.lock = threading.RLock()  # held by every handler and tick: nodes are single-threaded in effect
+        self.bus = Bus(graph.robot, endpoint or graph.bus.endpoint, config_file=graph.bus.client_config)
+        self.clock = Clock(self.bus, graph.use_sim_time)
+
+    # ---- logging ----
+
+    def log(self, event: str, level: str = "info", **fields) -> None:
+        line = {"t": round(time.time(), 4), "node": self.name, "level": level, "event": event, **fields}
+        print(json.dumps(line, default=str), file=sys.stderr, flush=True)
+
+    # ---- bus helpers ----
+
+    def publisher(self, topic: str, **kw):
+        return self.bus.publisher(topic, **kw)
+
+    def subscribe(self, topic: str, handler: Callable[[Any, RawSample], None], typename: str | None = None) -> None:
+        """Decode samples of `topic` and call handler(msg, raw) under the node lock.
+
+        A payload that does not decode, or that the handler rejects with ValueError, is counted as
+        malformed and logged; it never reaches or crashes the node.
+        """
+        typename = typename or TOPICS[topic]
+
+        def on_raw(raw: RawSample) -> None:
+            if self.stop_event.is_set():
+                return
+            self.counters.add(topic, "received")
+            try:
+                msg = raw.decode(typename)
+                with self.lock:
+                    handler(msg, raw)
+            except (messages.DecodeError, ValueError) as exc:
+                self.counters.add(topic, "malformed")
+                self.log("malformed", level="warn", topic=topic, reason=str(exc)[:300])
+            except Exception as exc:  # noqa: BLE001 - a bad sample must never kill the node
+                self.counters.add(topic, "dropped")
+                self.log("handler_error", level="error", topic=topic, reason=f"{type(exc).__name__}: {exc}"[:300])
+
+        self.bus.subscribe(topic, on_raw)
+
+    # ---- lifecycle ----
+
+    def setup(self) -> None:
+        """Declare publishers and subscriptions, load models. Runs before the liveliness token."""
+
+    def tick(self) -> None:
+        """Periodic work at `rate_hz` on the node's clock."""
+
+    def teardown(self) -> None:
+        """Last words (e.g. a zero command) before the session closes."""
+
+    def run(self) -> int:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: self.stop_event.set())
+        try:
+            self.setup()
+            self.bus.declare_node(self.name)
+            self.log("ready", robot=self.graph.robot, sim_time=self.graph.use_sim_time)
+            self.spin()
+            return 0
+        except ConfigError as exc:
+            self.log("config_error", level="error", reason=str(exc))
+            return 2
+        finally:
+            try:
+                self.teardown()
+            finally:
+                self.bus.close()
+                self.log("shutdown", counters=self.counters.snapshot(), session_closed=self.bus.closed)
+
+    def spin(self) -> None:
+        if self.rate_hz <= 0:
+            while not self.stop_event.wait(0.1):
+                pass
+            return
+        period = 1.0 / self.rate_hz
+        while not self.stop_event.is_set() and not self.clock.started:
+            self.stop_event.wait(0.01)
+        next_t = self.clock.now()
+        while self.clock.wait_until(next_t, self.stop_event):
+            with self.lock:
+                self.tick()
+            next_t += period
+            now = self.clock.now()
+            if next_t < now - period:  # fell behind (e.g. paused clock jumped): skip, don't burst
+                next_t = now
+
+    @classmethod
+    def main(cls, argv: list[str] | None = None) -> None:
+        ap = argparse.ArgumentParser(description=(cls.__doc__ or "").strip().splitlines()[0] if cls.__doc__ else None)
+        ap.add_argument("--config", required=True, help="graph YAML")
+        ap.add_argument("--name", default=None, help="node name in the graph (default: module name)")
+        ap.add_argument("--endpoint", default=None, help="router endpoint (overrides bus.endpoint)")
+        args = ap.parse_args(argv)
+        die_with_parent()
+        name = args.name or cls.__module__.rsplit(".", 1)[-1]
+        try:
+            graph = load_graph(args.config)
+            if name not in graph.nodes:
+                raise ConfigError(f"nodes.{name}: not in {args.config}")
+            node = cls(graph, name, args.endpoint)
+        except ConfigError as exc:
+            print(json.dumps({"node": name, "level": "error", "event": "config_error", "reason": str(exc)}),
+                  file=sys.stderr, flush=True)
+            sys.exit(2)
+        sys.exit(node.run())

@@ -1,0 +1,191 @@
+"""One simulated episode across the real processes: launch the graph, watch it, stop it, sum it up.
+
+`locus sim` and the end-to-end tests call `run_sim`. It only observes the bus (sim_status, mode); the
+robot is driven by the nodes alone. The graph's endpoint is written to a per-user state file so
+`locus topic …`, `locus nodes` and `locus goal` find a running robot without being told.
+"""
+from __future__ import annotations
+
+import getpass
+import json
+import tempfile
+import threading
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from locus_runtime.bus import Bus
+from locus_runtime.launcher import Launcher
+from locus_runtime.node import GraphConfig
+
+
+def state_dir() -> Path:
+    return Path(tempfile.gettempdir()) / f"locus-{getpass.getuser()}"
+
+
+def write_endpoint(robot: str, endpoint: str) -> Path:
+    path = state_dir() / f"{robot}.endpoint"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(endpoint)
+    return path
+
+
+def find_endpoint(robot: str | None = None) -> tuple[str, str]:
+    """(robot, endpoint) of a running graph: the robot's state file, or the newest one."""
+    files = sorted(state_dir().glob(f"{robot or '*'}.endpoint"), key=lambda p: p.stat().st_mtime, reverse=True)
+    if not files:
+        raise FileNotFoundError("no running LOCUS graph found (start one with `locus sim` / `locus launch`, "
+                                "or pass --endpoint and --robot)")
+    return files[0].stem, files[0].read_text().strip()
+
+
+@dataclass
+class SimOutcome:
+    reached: bool
+    collided: bool
+    time_s: float | None  # sim time to the goal (None if not reached)
+    min_clearance_m: float
+    mode_switches: int
+    sim_time_s: float
+    scenario: str
+    profile: str
+    wall_s: float
+    end_reason: str
+    dead_nodes: list[str] = field(default_factory=list)
+    exit_codes: dict[str, int] = field(default_factory=dict)
+    trajectory: list[list[float]] = field(default_factory=list)  # [t, x, y, θ, mode]
+
+    def summary(self) -> dict:
+        out = asdict(self)
+        out.pop("trajectory")
+        return out
+
+
+class _Watch:
+    """Thread-safe latest state gathered from sim_status and mode."""
+
+    def __init__(self):
+        self.lock = threading.Lock()
+        self.status = None
+        self.mode = -1
+        self.mode_name = "-"
+        self.switches = 0
+        self.trajectory: list[list[float]] = []
+
+    def on_status(self, raw) -> None:
+        try:
+            s = raw.decode("locus_msgs/msg/SimStatus")
+        except ValueError:
+            return
+        with self.lock:
+            self.status = s
+            self.trajectory.append([s.sim_time, s.x, s.y, s.theta, self.mode])
+
+    def on_mode(self, raw) -> None:
+        try:
+            msg = raw.decode("locus_msgs/msg/ModeState")
+        except ValueError:
+            return
+        with self.lock:
+            self.mode, self.mode_name = int(msg.mode), msg.mode_name
+            self.switches += int(msg.switched)
+
+
+def status_line(watch: _Watch) -> str:
+    with watch.lock:
+        s = watch.status
+        if s is None:
+            return "waiting for the simulator…"
+        dist = float(np.hypot(s.x - s.goal_x, s.y - s.goal_y))
+        return (f"t={s.sim_time:6.2f}s  pose=({s.x:+.2f}, {s.y:+.2f}, {np.degrees(s.theta):+5.0f}°)  "
+                f"goal {dist:5.2f} m  clearance {s.clearance:4.2f} m (min {s.min_clearance:4.2f})  "
+                f"mode {watch.mode_name}  switches {watch.switches}")
+
+
+def run_sim(graph: GraphConfig, timeout_s: float, run_dir: str | Path, sink: Callable[[str], None] | None = None,
+            on_status: Callable[[str], None] | None = None, startup_s: float = 60.0,
+            status_every_s: float = 0.25) -> SimOutcome:
+    """Launch `graph`, wait for goal / collision / `timeout_s` of sim time, stop every process."""
+    from locus_runtime.world import load_scenario  # noqa: PLC0415
+
+    scenario = load_scenario(graph.scenario)
+    launcher = Launcher(graph, sink=sink, run_dir=run_dir)
+    watch = _Watch()
+    wall0 = time.monotonic()
+    end_reason = "stopped"
+    dead: list[str] = []
+    launcher.start()
+    try:
+        write_endpoint(graph.robot, launcher.endpoint)
+        wall_limit = startup_s + timeout_s / graph.speed * 3 + 10
+        with Bus(graph.robot, launcher.endpoint) as bus:
+            bus.subscribe("sim_status", watch.on_status)
+            bus.subscribe("mode", watch.on_mode)
+            next_print = 0.0
+            while True:
+                time.sleep(0.02)
+                now = time.monotonic() - wall0
+                if on_status is not None and now >= next_print:
+                    on_status(status_line(watch))
+                    next_print = now + status_every_s
+                with watch.lock:
+                    s = watch.status
+                if s is not None and s.collided:
+                    end_reason = "collided"
+                    break
+                if s is not None and s.reached:
+                    end_reason = "reached"
+                    break
+                if s is not None and s.sim_time >= timeout_s:
+                    end_reason = "timeout"
+                    break
+                gone = launcher.dead()
+                if gone:
+                    dead = [p.name for p in gone]
+                    end_reason = f"node died: {', '.join(dead)}"
+                    break
+                if now > wall_limit:
+                    end_reason = "wall-clock limit" if s is not None else "simulator never started"
+                    break
+            if on_status is not None:
+                on_status(status_line(watch))
+    finally:
+        codes = launcher.stop()
+    with watch.lock:
+        s = watch.status
+        traj = list(watch.trajectory)
+        switches = watch.switches
+    reached = bool(s is not None and s.reached)
+    return SimOutcome(
+        reached=reached, collided=bool(s is not None and s.collided),
+        time_s=float(s.sim_time) if reached else None,
+        min_clearance_m=float(s.min_clearance) if s is not None else float("nan"),
+        mode_switches=int(switches), sim_time_s=float(s.sim_time) if s is not None else 0.0,
+        scenario=scenario.name, profile=graph.profile, wall_s=time.monotonic() - wall0, end_reason=end_reason,
+        dead_nodes=dead, exit_codes=codes, trajectory=traj)
+
+
+def save_outcome(outcome: SimOutcome, json_path: Path, png_path: Path | None, scenario, goal_tolerance: float) -> None:
+    json_path.parent.mkdir(parents=True, exist_ok=True)
+    data = outcome.summary() | {"trajectory": outcome.trajectory}
+    json_path.write_text(json.dumps(data, indent=2))
+    if png_path is None:
+        return
+    from locus_runtime.plots import draw_path, draw_world, plt  # noqa: PLC0415
+
+    fig, ax = plt.subplots(figsize=(6, 6))
+    draw_world(ax, scenario, goal_tolerance)
+    if outcome.trajectory:
+        traj = np.asarray(outcome.trajectory)
+        draw_path(ax, traj[:, 1:4], traj[1:, 4].astype(int))
+        ax.legend(loc="upper right", fontsize=8)
+    verdict = "collided" if outcome.collided else ("reached" if outcome.reached else outcome.end_reason)
+    when = f" in {outcome.time_s:.2f} s" if outcome.reached else ""
+    ax.set_title(f"{outcome.scenario}: {verdict}{when}, min clearance {outcome.min_clearance_m:.2f} m, "
+                 f"{outcome.mode_switches} mode switches", fontsize=9)
+    png_path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(png_path, dpi=120, bbox_inches="tight")
+    plt.close(fig)

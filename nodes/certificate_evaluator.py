@@ -1,0 +1,128 @@
+"""Certificate evaluator: latest scan + goal → h, V and h′/V′ for every candidate input (the lookahead).
+
+A fresh scan is evaluated as soon as it arrives (with `goal_sync_s` > 0 it first waits, bounded, for
+odometry of the same instant). When the lidar is slower than control (LDS-01: 5 Hz), the last scan is
+re-evaluated with the current goal once a control period (+ `stale_grace_s`) passes without a new
+one, flagged `stale_scan` with its age — the paper's hardware behaviour.
+"""
+from __future__ import annotations
+
+import math
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from locus_runtime import messages as m
+from locus_runtime.certificates import default_checkpoint, load_checkpoint
+from locus_runtime.lidar import ranges_to_points
+from locus_runtime.lookahead import CandidateEvaluator, candidate_motions
+from locus_runtime.node import Node
+
+
+@dataclass(frozen=True)
+class Params:
+    checkpoint: str | None = None  # default: the graph's checkpoint, else the profile's shipped one
+    stale_grace_s: float = 0.01
+    goal_sync_s: float = 0.0  # wall seconds to wait for odometry stamped at the scan's instant
+    max_scan_age_s: float = 1.0  # older scans are not re-used: the supervisor's fail-safe takes over
+    threads: int = 1
+
+
+class CertificateEvaluator(Node):
+    Params = Params
+
+    @property
+    def rate_hz(self) -> float:  # checks for a stale scan at the plant rate
+        return 1.0 / self.profile.sim_dt
+
+    def setup(self) -> None:
+        import torch  # noqa: PLC0415
+
+        torch.set_num_threads(self.params.threads)
+        path = Path(self.params.checkpoint or self.graph.checkpoint or default_checkpoint(self.profile.name))
+        self.model, self.meta = load_checkpoint(path, self.profile)
+        self.grid = self.profile.grid().astype(np.float64)
+        # the benchmark's LocusPolicy holds the same compiled evaluator: same numbers, bit for bit
+        self.evaluate_fn = CandidateEvaluator(self.model, candidate_motions(self.profile.grid(), self.profile.control_dt))
+        self.points = None  # latest scan as points (R, 2)
+        self.scan_t = -math.inf
+        self.scan_seq = 0
+        self.scan_origin = None
+        self.pending = False  # a fresh scan not yet evaluated
+        self.goal = None
+        self.goal_t = -math.inf
+        self.last_eval_t = -math.inf
+        self.sync_timer: threading.Timer | None = None
+        self.pub = self.publisher("certificates")
+        self.subscribe("scan", self.on_scan)
+        self.subscribe("goal_relative", self.on_goal)
+        self.evaluate_fn(np.zeros((1, self.profile.lidar.n_rays, 2)) + 1.0, np.ones((1, 2)))  # compile before ready
+        self.log("checkpoint", path=str(path), profile=self.meta.get("profile"))
+
+    def on_scan(self, msg, raw) -> None:
+        ranges = m.scan_ranges(msg, self.profile.lidar)
+        if np.isnan(ranges).any():
+            raise ValueError("NaN range in scan")
+        self.points = ranges_to_points(ranges, self.profile.lidar)
+        self.scan_t = m.stamp_seconds(msg.header.stamp)
+        self.scan_seq += 1
+        self.scan_origin = raw.origin_ns
+        self.pending = True
+        if self.goal is None:
+            return
+        if self.params.goal_sync_s > 0 and self.goal_t < self.scan_t - 1e-9:
+            self.sync_timer = threading.Timer(self.params.goal_sync_s, self.sync_expired, args=(self.scan_seq,))
+            self.sync_timer.daemon = True
+            self.sync_timer.start()
+            return
+        self.evaluate(fresh=True)
+
+    def sync_expired(self, seq: int) -> None:
+        with self.lock:
+            if self.pending and self.scan_seq == seq and not self.stop_event.is_set():
+                self.evaluate(fresh=True)
+
+    def on_goal(self, msg, raw) -> None:
+        goal = np.array([msg.x, msg.y], dtype=np.float64)
+        if not np.isfinite(goal).all():
+            raise ValueError("non-finite goal")
+        self.goal, self.goal_t = goal, m.stamp_seconds(msg.header.stamp)
+        if self.pending and (self.params.goal_sync_s <= 0 or self.goal_t >= self.scan_t - 1e-9):
+            self.evaluate(fresh=True)
+
+    def tick(self) -> None:
+        if self.points is None or self.goal is None or self.pending:
+            return
+        now = self.clock.now()
+        if now - self.last_eval_t >= self.profile.control_dt + self.params.stale_grace_s - 1e-9 \
+                and now - self.scan_t <= self.params.max_scan_age_s:
+            self.evaluate(fresh=False)
+
+    def evaluate(self, fresh: bool) -> None:
+        start = time.perf_counter()
+        vals = self.evaluate_fn(self.points[None], self.goal[None])
+        stamp = self.scan_t if fresh else self.clock.now()
+        self.pending = False
+        self.last_eval_t = stamp
+        msg = m.make("locus_msgs/msg/CertificateState", stamp, "base_link",
+                     h=float(vals.h[0]), v=float(vals.V[0]), goal_range=float(vals.rho[0]),
+                     goal_bearing=float(math.atan2(self.goal[1], self.goal[0])),
+                     candidate_v=self.grid[:, 0], candidate_omega=self.grid[:, 1],
+                     h_next=vals.h_next[0], v_next=vals.V_next[0],
+                     cbf_feasible=bool((vals.h_next[0] <= (1 - self.profile.controller.alpha_h) * vals.h[0]).any()),
+                     stale_scan=not fresh, scan_age_s=float(stamp - self.scan_t), scan_seq=self.scan_seq,
+                     compute_ms=(time.perf_counter() - start) * 1e3)
+        self.pub.put(msg, origin_ns=self.scan_origin if fresh else None)
+
+    def teardown(self) -> None:
+        if self.sync_timer is not None:
+            self.sync_timer.cancel()
+
+
+NODE = CertificateEvaluator
+
+if __name__ == "__main__":
+    NODE.main()

@@ -1,0 +1,75 @@
+"""Odometry: wheel ticks (+ IMU yaw) → nav_msgs/Odometry in the odom frame, and the goal relative to the robot.
+
+The odom frame starts at `initial_pose` (in simulation the scenario's start, so odom = world); goals
+arrive on `goal` (PoseStamped in the odom frame) or come from the graph's scenario / `goal` param.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from locus_runtime import messages as m
+from locus_runtime.dynamics import goal_in_body
+from locus_runtime.node import Node
+from locus_runtime.odometry import WheelOdometry
+from locus_runtime.world import load_scenario
+
+
+@dataclass(frozen=True)
+class Params:
+    use_imu: bool = True
+    ticks_per_rev: int = 4096
+    initial_pose: tuple[float, float, float] | None = None  # default: the scenario's start, else 0
+    goal: tuple[float, float] | None = None  # default: the scenario's goal, else none until `goal`
+
+
+class Odometry(Node):
+    Params = Params
+
+    def setup(self) -> None:
+        scenario = load_scenario(self.graph.scenario) if self.graph.scenario else None
+        pose = self.params.initial_pose or (scenario.start if scenario else (0.0, 0.0, 0.0))
+        goal = self.params.goal or (scenario.goal if scenario else None)
+        self.goal = None if goal is None else np.asarray(goal, dtype=np.float64)
+        self.odom = WheelOdometry(self.profile.wheel_radius, self.profile.wheel_separation,
+                                  self.params.ticks_per_rev, tuple(pose))
+        self.imu_yaw: float | None = None
+        self.pub_odom = self.publisher("odom")
+        self.pub_goal = self.publisher("goal_relative")
+        self.subscribe("wheel_state", self.on_wheels)
+        self.subscribe("goal", self.on_goal)
+        if self.params.use_imu:
+            self.subscribe("imu", self.on_imu)
+
+    def on_imu(self, msg, raw) -> None:
+        yaw = m.yaw_of(msg.orientation)
+        if not math.isfinite(yaw):
+            raise ValueError("non-finite IMU orientation")
+        self.imu_yaw = yaw
+
+    def on_goal(self, msg, raw) -> None:
+        x, y, _ = m.pose_xyyaw(msg.pose)
+        if not (math.isfinite(x) and math.isfinite(y)):
+            raise ValueError("non-finite goal")
+        self.goal = np.array([x, y])
+        self.log("goal", x=x, y=y)
+
+    def on_wheels(self, msg, raw) -> None:
+        t = m.stamp_seconds(msg.header.stamp)
+        pose = self.odom.update(t, int(msg.left_ticks), int(msg.right_ticks),
+                                self.imu_yaw if self.params.use_imu else None)
+        v, w = self.odom.twist
+        self.pub_odom.put(m.odometry(t, *pose, v, w), origin_ns=raw.origin_ns)
+        if self.goal is not None:
+            g = goal_in_body(pose[None], self.goal[None])[0]
+            self.pub_goal.put(m.make("locus_msgs/msg/GoalRelative", t, "base_link", x=float(g[0]), y=float(g[1]),
+                                     range=float(np.hypot(*g)), bearing=float(math.atan2(g[1], g[0])),
+                                     goal_x=float(self.goal[0]), goal_y=float(self.goal[1])))
+
+
+NODE = Odometry
+
+if __name__ == "__main__":
+    NODE.main()

@@ -1,0 +1,132 @@
+"""Pipeline latency across the real processes: scan published → motor bridge holding the resulting command.
+
+Starts a router + certificate_evaluator + supervisor + motor_bridge + fault_monitor on wall time,
+plays lidar scans (ray cast in random paper worlds) at `rate_hz`, and reads the motor bridge's own
+measurement (`wheel_cmd.source_age_ms`: CLOCK_MONOTONIC at the bridge minus the scan's publish time,
+carried through every hop as the sample attachment). Run: `locus bench latency --json PATH` or
+`python -m tools.bench_latency`.
+"""
+from __future__ import annotations
+
+import json
+import math
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def _checkpoint(profile, checkpoint, tmp: Path) -> tuple[Path, str]:
+    from locus_runtime.certificates import Certificates, default_checkpoint, metadata_for, save_checkpoint  # noqa: PLC0415
+
+    if checkpoint:
+        return Path(checkpoint), "given"
+    shipped = default_checkpoint(profile.name)
+    if shipped.is_file():
+        return shipped, "shipped"
+    # latency does not depend on the weights' values: same network, same operations
+    path = tmp / "untrained.pt"
+    save_checkpoint(path, Certificates(profile.collision_margin), metadata_for(profile, command="bench untrained"))
+    return path, "untrained (no shipped checkpoint yet)"
+
+
+def run(samples: int = 300, rate_hz: float = 10.0, checkpoint=None, warmup: int = 10, profile_name: str = "paper",
+        sink=None) -> dict:
+    from locus_runtime import messages as m  # noqa: PLC0415
+    from locus_runtime.bus import Bus  # noqa: PLC0415
+    from locus_runtime.launcher import Launcher  # noqa: PLC0415
+    from locus_runtime.lidar import cast_ranges  # noqa: PLC0415
+    from locus_runtime.node import graph_from_dict  # noqa: PLC0415
+    from locus_runtime.profiles import load_profile  # noqa: PLC0415
+    from locus_runtime.world import Worlds, paper_scenarios  # noqa: PLC0415
+
+    profile = load_profile(profile_name)
+    tmp = Path(tempfile.mkdtemp(prefix="locus-bench-latency-"))
+    ckpt, ckpt_kind = _checkpoint(profile, checkpoint, tmp)
+    graph = graph_from_dict({
+        "robot": "bench", "profile": profile.name, "checkpoint": str(ckpt), "use_sim_time": False,
+        "nodes": {
+            "certificate_evaluator": {"params": {}},
+            "supervisor": {"params": {"certificate_timeout_s": 1.0}},
+            "motor_bridge": {"params": {"cmd_timeout_s": 1.0}},
+            "fault_monitor": {"params": {"topics": {"scan": 1.0, "certificates": 1.0, "cmd_vel": 1.0}}},
+        }})
+    scen = paper_scenarios(32, seed=7, cfg=profile.world)
+    worlds = Worlds(scen)
+    scans = cast_ranges(worlds, worlds.starts, profile.lidar)
+    goals = [np.asarray(s.goal) - np.asarray(s.start[:2]) for s in scen]
+
+    held: dict[float, float] = {}  # scan stamp → source_age_ms at the motor bridge
+    seen_at_bench: dict[float, float] = {}
+    sent: dict[float, int] = {}
+    lock = threading.Lock()
+
+    def on_wheel(raw):
+        msg = raw.decode("locus_msgs/msg/WheelCommand")
+        stamp = round(m.stamp_seconds(msg.source_stamp), 6)
+        with lock:
+            if stamp in sent and stamp not in held and math.isfinite(msg.source_age_ms):
+                held[stamp] = msg.source_age_ms
+                seen_at_bench[stamp] = (raw.recv_ns - sent[stamp]) / 1e6
+
+    launcher = Launcher(graph, sink=sink or (lambda line: None), run_dir=tmp)
+    launcher.start()
+    try:
+        with Bus(graph.robot, launcher.endpoint) as bus:
+            bus.subscribe("wheel_cmd", on_wheel)
+            pub_scan = bus.publisher("scan")
+            pub_goal = bus.publisher("goal_relative")
+            deadline = time.monotonic() + 60
+            while set(bus.alive_nodes(0.5)) < set(graph.nodes):
+                if time.monotonic() > deadline or launcher.dead():
+                    raise RuntimeError("bench graph did not come up:\n" + "\n".join(launcher.lines))
+                time.sleep(0.1)
+            pub_scan.wait_matched(5.0)
+            pub_goal.wait_matched(5.0)
+            period = 1.0 / rate_hz
+            next_t = time.monotonic()
+            for i in range(samples + warmup):
+                k = i % len(scen)
+                g = goals[k]
+                now = time.time()
+                pub_goal.put(m.make("locus_msgs/msg/GoalRelative", now, "base_link", x=float(g[0]), y=float(g[1]),
+                                    range=float(np.hypot(*g)), bearing=float(math.atan2(g[1], g[0])),
+                                    goal_x=0.0, goal_y=0.0))
+                time.sleep(0.002)  # the goal is older than the scan, as with real odometry
+                stamp = round(time.time(), 6)
+                origin = time.monotonic_ns()
+                with lock:
+                    if i >= warmup:
+                        sent[stamp] = origin
+                pub_scan.put(m.laser_scan(stamp, scans[k], profile.lidar), origin_ns=origin)
+                next_t += period
+                time.sleep(max(0.0, next_t - time.monotonic()))
+            time.sleep(0.5)
+    finally:
+        launcher.stop()
+    with lock:
+        lat = np.array([held[s] for s in sorted(held)])
+        bench_seen = np.array([seen_at_bench[s] for s in sorted(held)])
+    result = {
+        "p50_ms": float(np.percentile(lat, 50)) if lat.size else float("nan"),
+        "p99_ms": float(np.percentile(lat, 99)) if lat.size else float("nan"),
+        "mean_ms": float(lat.mean()) if lat.size else float("nan"),
+        "max_ms": float(lat.max()) if lat.size else float("nan"),
+        "samples": int(lat.size),
+        "sent": samples,
+        "lost": samples - int(lat.size),
+        "rate_hz": rate_hz,
+        "bench_observed_p50_ms": float(np.percentile(bench_seen, 50)) if lat.size else float("nan"),
+        "checkpoint": ckpt_kind,
+        "what": "scan publish → motor_bridge holding the command (evaluator, supervisor, bridge: 3 hops via router)",
+        "all_ms": lat.round(4).tolist(),
+    }
+    return result
+
+
+if __name__ == "__main__":
+    out = run(samples=int(sys.argv[1]) if len(sys.argv) > 1 else 300)
+    print(json.dumps({k: v for k, v in out.items() if k != "all_ms"}, indent=2))
