@@ -1,0 +1,302 @@
+"""`locus check`: re-run the certificate evaluator and supervisor offline on a recorded session.
+
+Deterministic: the same core calls the nodes make (`CandidateEvaluator` → `HybridController.select`
+with a `HybridState` and a seeded generator), fed with the recorded scans and goals, one decision
+per recorded decision. Where the recording holds the nodes' outputs (CertificateState, ModeState,
+cmd_vel) every step is compared with them within a tolerance; this is how a controller change is
+regression-tested against yesterday's sessions. A plain sensor bag (scans + odometry) is evaluated
+the same way, one decision per scan, and reported without comparison.
+"""
+from __future__ import annotations
+
+import json
+import math
+from bisect import bisect_right
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from locus_runtime import bags, messages
+from locus_runtime.bags import LidarMount, ScanAdapter, Source, SourceError
+from locus_runtime.controller import EXPLORATORY, MODE_NAMES, HybridController, HybridState
+from locus_runtime.dynamics import goal_in_body
+from locus_runtime.profiles import RobotProfile
+
+CERT_TYPE = "locus_msgs/msg/CertificateState"
+MODE_TYPE = "locus_msgs/msg/ModeState"
+GOAL_TYPE = "geometry_msgs/msg/PoseStamped"
+CMD_TYPE = "geometry_msgs/msg/TwistStamped"
+FAILSAFE = 2  # ModeState.FAILSAFE: a runtime condition (stale inputs, e-stop), not the core's choice
+MAX_DIFFERENCES = 200
+
+
+@dataclass(frozen=True)
+class Tolerance:
+    h: float = 1e-4
+    V: float = 1e-4
+    command: float = 1e-4
+
+
+@dataclass
+class Step:
+    """One evaluator + supervisor call: its inputs and what the recording says it produced."""
+
+    t_ns: int
+    points: np.ndarray  # (R, 2)
+    goal: np.ndarray  # (2,) robot frame
+    cert: object | None = None
+    mode: object | None = None
+    cmd: tuple[float, float] | None = None
+
+
+@dataclass
+class Session:
+    """The decision steps of one robot in a recording, and where its inputs came from."""
+
+    robot: str
+    steps: list[Step]
+    kind: str  # "recorded_decisions" or "sensor_only"
+    scan_topic: str
+    mount: LidarMount
+    notes: list[str] = field(default_factory=list)
+
+
+def _stamp_ns(stamp) -> int:
+    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+
+
+def _decoded(source: Source, topic: str | None, typename: str) -> list[tuple[int, object]]:
+    """(log time, message) for every decodable message of `topic` (malformed ones are skipped)."""
+    out = []
+    if topic is None:
+        return out
+    for rec in source.messages([topic]):
+        try:
+            out.append((rec.log_time, messages.decode(rec.data, typename)))
+        except messages.DecodeError:
+            continue
+    return out
+
+
+def _latest_before(times: list[int], t: int) -> int | None:
+    i = bisect_right(times, t) - 1
+    return i if i >= 0 else None
+
+
+def _robots(summary) -> list[str]:
+    names = set()
+    for topic in summary.topics:
+        parts = topic.strip("/").split("/")
+        if len(parts) >= 2:
+            names.add(parts[0])
+    return sorted(names)
+
+
+def load_session(source: Source, profile: RobotProfile, robot: str | None = None, scan_topic: str | None = None,
+                 odom_topic: str | None = None, goal: tuple[float, float] | None = None,
+                 mount: LidarMount | None = None) -> Session:
+    """Collect the decision steps: recorded certificates drive them when present, else the scans."""
+    summary = source.summary()
+    notes: list[str] = []
+    if robot is None and scan_topic is None:
+        with_certs = [r for r in _robots(summary) if f"/{r}/certificates" in summary.topics]
+        with_scans = [r for r in _robots(summary) if f"/{r}/scan" in summary.topics]
+        candidates = with_certs or with_scans
+        if len(candidates) > 1:
+            raise SourceError(f"several robots in the recording ({', '.join(candidates)}): choose one with --robot")
+        robot = candidates[0] if candidates else None
+    prefix = f"/{robot}/" if robot else None
+
+    def topic(name: str, typename: str, wanted: str | None, role: str) -> str | None:
+        if wanted is not None or prefix is None:
+            return bags.find_topic(summary, typename, wanted, role)
+        t = prefix + name
+        return t if t in summary.topics else None
+
+    scan_t = topic("scan", bags.SCAN_TYPE, scan_topic, "scan")
+    if scan_t is None:
+        raise SourceError(f"no sensor_msgs/LaserScan topic in {source.path} (give --scan-topic)")
+    scans = _decoded(source, scan_t, bags.SCAN_TYPE)
+    if not scans:
+        raise SourceError(f"{scan_t}: no decodable LaserScan messages")
+    certs = _decoded(source, topic("certificates", CERT_TYPE, None, "certificates"), CERT_TYPE)
+    odom_t = topic("odom", bags.ODOM_TYPE, odom_topic, "odom")
+
+    if mount is None and not certs:
+        lidar_frame = scans[0][1].header.frame_id
+        odoms = _decoded(source, odom_t, bags.ODOM_TYPE)[:1]
+        base_frame = odoms[0][1].child_frame_id if odoms else "base_link"
+        for base in dict.fromkeys([base_frame, "base_link", "base_footprint"]):
+            mount = bags.static_mount(source, summary, base, lidar_frame)
+            if mount is not None:
+                notes.append(f"lidar mount from tf_static: {base} → {lidar_frame}")
+                break
+    adapter = ScanAdapter(profile.lidar, mount)
+
+    scan_times = [t for t, _ in scans]
+    by_stamp = {_stamp_ns(m.header.stamp): i for i, (_, m) in enumerate(scans)}
+    points_cache: dict[int, np.ndarray] = {}
+
+    def points_of(i: int) -> np.ndarray:
+        if i not in points_cache:
+            points_cache[i] = adapter.points(scans[i][1])
+        return points_cache[i]
+
+    steps: list[Step] = []
+    if certs:
+        modes = _decoded(source, topic("mode", MODE_TYPE, None, "mode"), MODE_TYPE)
+        cmds = _decoded(source, topic("cmd_vel", CMD_TYPE, None, "cmd_vel"), CMD_TYPE)
+        mode_by_stamp = {_stamp_ns(m.header.stamp): m for _, m in modes}
+        cmd_by_stamp = {_stamp_ns(m.header.stamp): messages.twist_command(m) for _, m in cmds}
+        # A fresh certificate carries its scan's stamp; a stale one (slow lidar) re-uses the scan
+        # numbered scan_seq by the evaluator, whose numbering the fresh ones tie to ours.
+        unmatched, seq_offset = 0, None
+        for t, cert in certs:
+            i = by_stamp.get(_stamp_ns(cert.header.stamp)) if not cert.stale_scan else None
+            if i is not None:
+                seq_offset = i - (int(cert.scan_seq) - 1)
+            elif seq_offset is not None and 0 <= int(cert.scan_seq) - 1 + seq_offset < len(scans):
+                i = int(cert.scan_seq) - 1 + seq_offset
+            else:
+                unmatched += 1
+                i = _latest_before(scan_times, t)
+                if i is None:
+                    continue
+            g = np.array([cert.goal_range * math.cos(cert.goal_bearing), cert.goal_range * math.sin(cert.goal_bearing)])
+            key = _stamp_ns(cert.header.stamp)
+            steps.append(Step(t, points_of(i), g, cert, mode_by_stamp.get(key), cmd_by_stamp.get(key)))
+        if unmatched:
+            notes.append(f"{unmatched} certificate(s) matched to a scan by receive time, not by stamp/scan_seq")
+        kind = "recorded_decisions"
+    else:
+        odoms = _decoded(source, odom_t, bags.ODOM_TYPE)
+        if not odoms:
+            raise SourceError(f"no nav_msgs/Odometry in {source.path} (give --odom-topic): the goal needs a pose")
+        goals = _decoded(source, topic("goal", GOAL_TYPE, None, "goal"), GOAL_TYPE)
+        odom_times = [t for t, _ in odoms]
+        goal_times = [t for t, _ in goals]
+        fixed = np.asarray(goal if goal is not None else profile.world.goal, dtype=np.float64)
+        notes.append("goal from the recorded goal topic" if goals and goal is None
+                     else f"goal fixed at {fixed.tolist()} in the odometry frame")
+        for i, (t, _) in enumerate(scans):
+            j = _latest_before(odom_times, t)
+            if j is None:
+                continue
+            pose = np.array(messages.pose_xyyaw(odoms[j][1].pose.pose))
+            gw = fixed
+            k = _latest_before(goal_times, t) if goals and goal is None else None
+            if k is not None:
+                gw = np.array(messages.pose_xyyaw(goals[k][1].pose)[:2])
+            steps.append(Step(t, points_of(i), goal_in_body(pose[None], gw[None])[0]))
+        kind = "sensor_only"
+    return Session(robot or "", steps, kind, scan_t, adapter.mount, notes)
+
+
+@dataclass
+class Difference:
+    step: int
+    t_s: float
+    fields: dict
+
+
+def check_session(session: Session, profile: RobotProfile, model, seed: int = 0, tol: Tolerance = Tolerance(),
+                  progress: Callable[[int, int], None] | None = None) -> dict:
+    """Re-run every step; the report has `steps`, `compared`, `diverged`, h/V ranges and the differences."""
+    from locus_runtime.lookahead import CandidateEvaluator, candidate_motions  # noqa: PLC0415 - torch
+
+    n = len(session.steps)
+    report = {"robot": session.robot, "kind": session.kind, "scan_topic": session.scan_topic,
+              "lidar_mount": asdict(session.mount), "profile": profile.name, "seed": seed,
+              "tolerance": asdict(tol), "notes": session.notes, "steps": n, "compared": 0, "diverged": 0,
+              "h_range": None, "V_range": None, "modes": {}, "failsafe_skipped": 0,
+              "max_abs_diff": {"h": 0.0, "V": 0.0, "h_next": 0.0, "V_next": 0.0, "command": 0.0},
+              "mismatches": {"h": 0, "V": 0, "h_next": 0, "V_next": 0, "mode": 0, "index": 0, "command": 0},
+              "command_range": None, "differences": []}
+    if n == 0:
+        return report
+    evaluate = CandidateEvaluator(model, candidate_motions(profile.grid(), profile.control_dt))
+    vals = evaluate(np.stack([s.points for s in session.steps]), np.stack([s.goal for s in session.steps]))
+    controller = HybridController(profile)
+    state = HybridState.initial(1)
+    rng = np.random.default_rng(seed)
+    t0 = session.steps[0].t_ns
+    mode_counts = {name: 0 for name in MODE_NAMES.values()}
+    commands = np.zeros((n, 2))
+    mx = report["max_abs_diff"]
+    miss = report["mismatches"]
+    for i, s in enumerate(session.steps):
+        v = vals.take(slice(i, i + 1))
+        decision, state = controller.select(v, state, rng)
+        commands[i] = decision.u[0]
+        mode_counts[MODE_NAMES[int(decision.mode[0])]] += 1
+        if progress is not None:
+            progress(i + 1, n)
+        if s.cert is None and s.mode is None and s.cmd is None:
+            continue
+        diff: dict = {}
+        if s.cert is not None:
+            _compare(diff, mx, miss, "h", v.h[0], s.cert.h, tol.h)
+            _compare(diff, mx, miss, "V", v.V[0], s.cert.v, tol.V)
+            for name, ours, theirs, t in (("h_next", v.h_next[0], s.cert.h_next, tol.h),
+                                          ("V_next", v.V_next[0], s.cert.v_next, tol.V)):
+                theirs = np.asarray(theirs)
+                if theirs.shape != ours.shape:
+                    diff[name] = {"recorded_len": int(theirs.size), "rerun_len": int(ours.size)}
+                    miss[name] += 1
+                else:
+                    _compare(diff, mx, miss, name, ours, theirs, t)
+        if s.mode is not None:
+            if int(s.mode.mode) == FAILSAFE:
+                report["failsafe_skipped"] += 1
+            else:
+                if int(s.mode.mode) != int(decision.mode[0]):
+                    diff["mode"] = {"recorded": int(s.mode.mode), "rerun": int(decision.mode[0])}
+                    miss["mode"] += 1
+                if int(s.mode.chosen_index) != int(decision.index[0]):
+                    diff["index"] = {"recorded": int(s.mode.chosen_index), "rerun": int(decision.index[0])}
+                    miss["index"] += 1
+                _compare(diff, mx, miss, "command", decision.u[0], (s.mode.command_v, s.mode.command_omega),
+                         tol.command)
+        if s.cmd is not None and "command" not in diff and (s.mode is None or int(s.mode.mode) != FAILSAFE):
+            _compare(diff, mx, miss, "command", decision.u[0], s.cmd, tol.command)
+        report["compared"] += 1
+        if diff:
+            report["diverged"] += 1
+            if len(report["differences"]) < MAX_DIFFERENCES:
+                report["differences"].append(asdict(Difference(i, round((s.t_ns - t0) / 1e9, 4), diff)))
+    report["h_range"] = [float(vals.h.min()), float(vals.h.max())]
+    report["V_range"] = [float(vals.V.min()), float(vals.V.max())]
+    report["modes"] = mode_counts
+    report["command_range"] = {"v": [float(commands[:, 0].min()), float(commands[:, 0].max())],
+                               "omega": [float(commands[:, 1].min()), float(commands[:, 1].max())]}
+    report["unsafe_steps"] = int((vals.h > 0).sum())
+    report["exploratory_steps"] = mode_counts[MODE_NAMES[EXPLORATORY]]
+    return report
+
+
+def _compare(diff: dict, mx: dict, miss: dict, name: str, ours, theirs, tol: float) -> None:
+    err = float(np.max(np.abs(np.asarray(ours, dtype=np.float64) - np.asarray(theirs, dtype=np.float64))))
+    if not math.isfinite(err):
+        err = math.inf
+    mx[name] = max(mx[name], err)
+    if err > tol:
+        miss[name] += 1
+        ours_l = np.asarray(ours).tolist()
+        theirs_l = np.asarray(theirs, dtype=np.float64).tolist()
+        diff[name] = {"recorded": theirs_l if np.ndim(theirs_l) == 0 or len(theirs_l) <= 4 else "…",
+                      "rerun": ours_l if np.ndim(ours_l) == 0 or len(ours_l) <= 4 else "…", "abs_diff": err}
+
+
+def recorded_seed(metadata: dict) -> int:
+    """The supervisor's sampling seed from the recorded graph (0, its default, if not recorded)."""
+    try:
+        graph = json.loads(metadata["locus.graph"]["json"])
+        return int(graph["nodes"]["supervisor"]["params"].get("seed", 0))
+    except (KeyError, TypeError, ValueError):
+        return 0
+
+
+def write_json(report: dict, path: str | Path) -> None:
+    Path(path).write_text(json.dumps(report, indent=2, default=float))
