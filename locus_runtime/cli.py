@@ -4,14 +4,14 @@ Heavy imports (torch, zenoh, cvxpy) happen inside commands so `locus --help` sta
 """
 import typer
 
-from locus_runtime.commands import baselines, evaluate
+from locus_runtime.commands import baselines, bench, evaluate, record, runtime
 
 app = typer.Typer(
     help="LOCUS: certified-safe learned lidar navigation — train, verify, evaluate, run.",
     no_args_is_help=True,
     pretty_exceptions_show_locals=False,
 )
-for group in (evaluate, baselines):
+for group in (evaluate, baselines, bench, runtime, record):
     app.add_typer(group.app)
 
 
