@@ -4,6 +4,7 @@ Heavy imports (torch, zenoh, cvxpy) happen inside commands so `locus --help` sta
 """
 import typer
 
+from locus_runtime.config import ConfigError
 from locus_runtime.commands import baselines, bench, evaluate, record, runtime
 
 app = typer.Typer(
@@ -16,4 +17,9 @@ for group in (evaluate, baselines, bench, runtime, record):
 
 
 def main() -> None:
-    app()
+    """Entry point: user errors (bad config, wrong checkpoint, missing file) print one line, exit 2."""
+    try:
+        app()
+    except (ConfigError, FileNotFoundError) as exc:
+        typer.secho(f"error: {exc}", fg="red", err=True)
+        raise SystemExit(2) from None
