@@ -1,0 +1,112 @@
+"""Graph validation, node robustness (malformed input), and clean shutdown of real node processes."""
+import json
+import os
+import re
+import signal
+import time
+
+import pytest
+
+from locus_runtime import messages as m
+from locus_runtime.bus import Bus
+from locus_runtime.config import ConfigError
+from locus_runtime.launcher import Launcher
+from locus_runtime.node import graph_from_dict, load_graph, validate_graph
+
+
+def sim_graph(checkpoint, **changes):
+    return load_graph("configs/sim.yaml").replace(checkpoint=str(checkpoint), **changes)
+
+
+@pytest.mark.parametrize("mutate, key", [
+    (lambda d: d["nodes"]["supervisor"]["params"].update(sed=1), "nodes.supervisor.params.sed"),
+    (lambda d: d["nodes"]["motor_bridge"]["params"].update(cmd_timeout_s="fast"), "nodes.motor_bridge.params.cmd_timeout_s"),
+    (lambda d: d["nodes"]["motor_bridge"]["params"].update(backend="warp"), "nodes.motor_bridge.params.backend"),
+    (lambda d: d["nodes"]["lidar_sim"].update(module="nodes.no_such_node"), "nodes.lidar_sim.module"),
+    (lambda d: d["bus"].update(endpoint="udp/1.2.3.4"), "bus.endpoint"),
+    (lambda d: d.update(speeed=2.0), "speeed"),
+    (lambda d: d.update(profile="no_such_robot"), "profile"),
+])
+def test_graph_errors_name_the_key(mutate, key):
+    from locus_runtime.config import load_yaml
+
+    data = load_yaml("configs/sim.yaml")
+    mutate(data)
+    with pytest.raises(ConfigError, match=re.escape(key)):
+        validate_graph(graph_from_dict(data))
+
+
+def test_shipped_graphs_load():
+    validate_graph(load_graph("configs/sim.yaml"))
+    for name in ("turtlebot3_burger", "turtlebot3_waffle_pi"):
+        graph = load_graph(f"configs/{name}.yaml")
+        assert graph.profile == name and "motor_bridge" in graph.nodes and "lidar" in graph.nodes
+
+
+def shutdown_records(launcher):
+    out = {}
+    for proc in launcher.procs:
+        for line in proc.tail:
+            try:
+                rec = json.loads(line)
+            except ValueError:
+                continue
+            if rec.get("event") == "shutdown":
+                out[proc.name] = rec
+    return out
+
+
+def alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    try:  # a zombie not yet reaped counts as gone
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().split()[2] != "Z"
+    except FileNotFoundError:
+        return False
+
+
+# every topic a node decodes, and who must count it
+INPUTS = {"scan": "certificate_evaluator", "goal_relative": "certificate_evaluator", "certificates": "supervisor",
+          "cmd_vel": "motor_bridge", "estop": "motor_bridge", "wheel_state": "odometry", "imu": "odometry",
+          "goal": "odometry", "ground_truth": "lidar_sim", "wheel_cmd": "sim_world"}
+
+
+@pytest.mark.timeout(120)
+def test_malformed_input_is_counted_and_ignored_and_sigterm_closes_sessions(prior_checkpoint, tmp_path):
+    graph = sim_graph(prior_checkpoint, speed=1.0)
+    launcher = Launcher(graph, sink=lambda line: None, run_dir=tmp_path)
+    launcher.start()
+    try:
+        with Bus(graph.robot, launcher.endpoint) as bus:
+            deadline = time.monotonic() + 60
+            while set(bus.alive_nodes(0.5)) < set(graph.nodes):
+                assert time.monotonic() < deadline and not launcher.dead(), "\n".join(launcher.lines)
+                time.sleep(0.2)
+            time.sleep(0.5)
+            pubs = {topic: bus.publisher(topic, block=True) for topic in INPUTS}
+            for topic, pub in pubs.items():
+                assert pub.wait_matched(5.0), topic
+                pub.put_bytes(b"\x00\x01\x00\x00not-cdr")  # undecodable
+            # decodes fine but is invalid: NaN command / NaN ranges
+            pubs["cmd_vel"].put(m.twist_stamped(0.0, float("nan"), 0.0))
+            time.sleep(1.0)
+            assert not launcher.dead(), "a node died on malformed input:\n" + "\n".join(launcher.lines)
+        pids = launcher.pids()
+        for proc in launcher.procs:  # SIGTERM each process ourselves: the nodes must close and exit 0
+            proc.popen.send_signal(signal.SIGTERM)
+        for proc in launcher.procs:
+            assert proc.popen.wait(10) == 0, f"{proc.name}: {list(proc.tail)[-5:]}"
+    finally:
+        launcher.stop()
+    records = shutdown_records(launcher)
+    for topic, node in INPUTS.items():
+        counts = records[node]["counters"][topic]
+        assert counts["malformed"] >= 1, (topic, node, counts)
+    assert records["motor_bridge"]["counters"]["cmd_vel"]["malformed"] >= 2  # the NaN command too
+    for name in graph.nodes:
+        assert records[name]["session_closed"] is True, name
+    assert records["router"]["session_closed"] is True
+    assert not [n for n, pid in pids.items() if alive(pid)]
