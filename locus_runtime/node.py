@@ -269,6 +269,8 @@ class Node:
                 self.counters.add(topic, "malformed")
                 self.log("malformed", level="warn", topic=topic, reason=str(exc)[:300])
             except Exception as exc:  # noqa: BLE001 - a bad sample must never kill the node
+                if self.stop_event.is_set():  # publishing while the session closes: shutting down anyway
+                    return
                 self.counters.add(topic, "dropped")
                 self.log("handler_error", level="error", topic=topic, reason=f"{type(exc).__name__}: {exc}"[:300])
 

@@ -65,7 +65,7 @@ class FaultMonitor(Node):
                 self.seen.add(name)
             else:
                 self.alive.discard(name)
-                if name in self.required:
+                if name in self.required and not self.stop_event.is_set():
                     self.log("node_lost", level="error", node=name)
 
     def conditions(self, now: float) -> dict[str, str]:

@@ -72,11 +72,21 @@ def run(samples: int = 300, rate_hz: float = 10.0, checkpoint=None, warmup: int 
                 held[stamp] = msg.source_age_ms
                 seen_at_bench[stamp] = (raw.recv_ns - sent[stamp]) / 1e6
 
+    stage_cert, compute = [], []  # scan → certificates seen here, evaluator compute time
+
+    def on_cert(raw):
+        msg = raw.decode("locus_msgs/msg/CertificateState")
+        if raw.origin_ns is not None and not msg.stale_scan:
+            with lock:
+                stage_cert.append((raw.recv_ns - raw.origin_ns) / 1e6)
+                compute.append(msg.compute_ms)
+
     launcher = Launcher(graph, sink=sink or (lambda line: None), run_dir=tmp)
     launcher.start()
     try:
         with Bus(graph.robot, launcher.endpoint) as bus:
             bus.subscribe("wheel_cmd", on_wheel)
+            bus.subscribe("certificates", on_cert)
             pub_scan = bus.publisher("scan")
             pub_goal = bus.publisher("goal_relative")
             deadline = time.monotonic() + 60
@@ -120,6 +130,8 @@ def run(samples: int = 300, rate_hz: float = 10.0, checkpoint=None, warmup: int 
         "lost": samples - int(lat.size),
         "rate_hz": rate_hz,
         "bench_observed_p50_ms": float(np.percentile(bench_seen, 50)) if lat.size else float("nan"),
+        "scan_to_certificates_p50_ms": float(np.median(stage_cert[warmup:])) if len(stage_cert) > warmup else None,
+        "evaluator_compute_p50_ms": float(np.median(compute[warmup:])) if len(compute) > warmup else None,
         "checkpoint": ckpt_kind,
         "what": "scan publish → motor_bridge holding the command (evaluator, supervisor, bridge: 3 hops via router)",
         "all_ms": lat.round(4).tolist(),

@@ -92,7 +92,7 @@ def sim(
         def show(line: str) -> None:
             if time.monotonic() - last[0] >= 1.0:
                 last[0] = time.monotonic()
-                console.print(line, highlight=False)
+                console.print(line, highlight=False, soft_wrap=True)
         outcome = run_sim(g, limit, run_dir, sink=sink, on_status=show)
     else:
         from rich.live import Live  # noqa: PLC0415
