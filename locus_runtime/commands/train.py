@@ -1,0 +1,124 @@
+"""`locus train` and `locus verify`: learn the certificates for a robot profile, then check them."""
+from __future__ import annotations
+
+import json
+import shlex
+from pathlib import Path
+
+import typer
+
+app = typer.Typer()
+
+
+def plot_losses(history: list[dict], path: Path, title: str) -> None:
+    """Loss-curve PNG: total train/validation loss and the train terms, per epoch (log scale)."""
+    import matplotlib  # noqa: PLC0415
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt  # noqa: PLC0415
+
+    epochs = [row["epoch"] for row in history]
+    fig, (ax_total, ax_terms) = plt.subplots(1, 2, figsize=(10, 3.8))
+    floor = 1e-6  # a term that is exactly 0 would vanish from a log plot
+    for key, label in (("train_loss", "train"), ("val_loss", "validation")):
+        ax_total.plot(epochs, [max(row[key], floor) for row in history], label=label)
+    for term in ("safe", "unsafe", "descent", "l2"):
+        ax_terms.plot(epochs, [max(row[f"train_{term}"], floor) for row in history], label=term)
+    for ax, name in ((ax_total, "loss L"), (ax_terms, "train loss terms")):
+        ax.set_yscale("log")
+        ax.set_xlabel("epoch")
+        ax.set_title(name)
+        ax.legend()
+        ax.grid(alpha=0.3)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+@app.command()
+def train(
+    profile: str = typer.Option("paper", help="robot profile name or YAML path"),
+    out: Path = typer.Option(..., help="output folder: <kind>.pt, <kind>_metrics.json, <kind>_loss.png"),
+    epochs: int = typer.Option(72, min=1),
+    samples: int = typer.Option(10_000, min=10, help="initial dataset size (10 % validation)"),
+    seed: int = typer.Option(0, help="seed of sampling, rollouts and weight initialisation"),
+    kind: str = typer.Option("locus", help="locus (observation-space oCBF/oCLF) or state_cbf (baseline)"),
+    env_seed: int = typer.Option(None, help="seed of the training environment (default: the fixed one)"),
+    threads: int = typer.Option(1, min=1, help="torch CPU threads"),
+) -> None:
+    """Train certificates in one static environment (paper §V) and write checkpoint, metrics and loss plot."""
+    import torch  # noqa: PLC0415
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn  # noqa: PLC0415
+
+    from locus_runtime.certificates import metadata_for, save_checkpoint  # noqa: PLC0415
+    from locus_runtime.profiles import load_profile  # noqa: PLC0415
+    from locus_runtime.training import TRAIN_ENV_SEED, TrainConfig, train as run_training  # noqa: PLC0415
+
+    if kind not in ("locus", "state_cbf"):
+        raise typer.BadParameter(f"--kind must be locus or state_cbf, got {kind!r}")
+    torch.set_num_threads(threads)
+    robot = load_profile(profile)
+    env_seed = TRAIN_ENV_SEED if env_seed is None else env_seed
+    cfg = TrainConfig(kind=kind, epochs=epochs, samples=samples, seed=seed, env_seed=env_seed)
+    command = shlex.join(["locus", "train", "--profile", profile, "--out", str(out), "--epochs", str(epochs),
+                          "--samples", str(samples), "--seed", str(seed), "--kind", kind]
+                         + (["--env-seed", str(env_seed)] if env_seed != TRAIN_ENV_SEED else []))
+
+    columns = (TextColumn("[bold]train {task.fields[what]}"), BarColumn(), TextColumn("epoch {task.completed}/{task.total}"),
+               TextColumn("loss {task.fields[loss]:.4f} val {task.fields[val]:.4f}"), TimeElapsedColumn(),
+               TimeRemainingColumn())
+    with Progress(*columns) as bar:
+        task = bar.add_task("train", total=epochs, what=f"{robot.name}/{kind}", loss=float("nan"), val=float("nan"))
+        result = run_training(robot, cfg, lambda epoch, row: bar.update(
+            task, completed=epoch + 1, loss=row["train_loss"], val=row["val_loss"]))
+
+    out.mkdir(parents=True, exist_ok=True)
+    meta = metadata_for(robot, command=command, seed=seed, epochs=epochs, kind=kind, train_env_seed=env_seed,
+                        metrics=result.metrics["final_val_full_grid"])
+    save_checkpoint(out / f"{kind}.pt", result.model, meta)
+    (out / f"{kind}_metrics.json").write_text(json.dumps(
+        {"command": command, **result.metrics, "history": result.history}, indent=1))
+    plot_losses(result.history, out / f"{kind}_loss.png", f"{robot.name} / {kind}: {command}")
+    val = result.metrics["final_val_full_grid"]
+    typer.echo(f"wrote {out / f'{kind}.pt'} in {result.metrics['wall_s']:.0f} s — validation (full grid): "
+               f"loss {val['loss']:.4f}, safe {val['safe_acc']:.1%}, unsafe {val['unsafe_acc']:.1%}, "
+               f"descent feasible {val['descent_ok']:.1%}")
+
+
+@app.command()
+def verify(
+    checkpoint: Path = typer.Argument(..., help="checkpoint file (.pt)"),
+    samples: int = typer.Option(100_000, min=1),
+    json_path: Path = typer.Option(None, "--json", help="write the report here"),
+    figure: Path = typer.Option(None, help="scatter PNG of the violations and failure positions"),
+    seed: int = typer.Option(0, help="seed of the verification environments and states"),
+    profile: str = typer.Option(None, help="robot profile (default: the one the checkpoint was trained for)"),
+    threads: int = typer.Option(1, min=1, help="torch CPU threads"),
+) -> None:
+    """Check the CBF constraint is feasible at sampled states of fresh random environments (paper §V-B)."""
+    import torch  # noqa: PLC0415
+    from rich.progress import Progress  # noqa: PLC0415
+
+    from locus_runtime.certificates import load_checkpoint  # noqa: PLC0415
+    from locus_runtime.profiles import load_profile  # noqa: PLC0415
+    from locus_runtime.verification import plot, verify as run_verification  # noqa: PLC0415
+
+    torch.set_num_threads(threads)
+    _, meta = load_checkpoint(checkpoint)
+    robot = load_profile(profile or meta["profile"])
+    model, _ = load_checkpoint(checkpoint, robot)
+    with Progress() as bar:
+        task = bar.add_task("verify", total=samples)
+        result, raw = run_verification(model, robot, samples, seed,
+                                       progress=lambda done, total: bar.update(task, completed=done))
+    result = {"checkpoint": str(checkpoint), **result}
+    if json_path is not None:
+        json_path.parent.mkdir(parents=True, exist_ok=True)
+        json_path.write_text(json.dumps(result, indent=1))
+    if figure is not None:
+        figure.parent.mkdir(parents=True, exist_ok=True)
+        plot(raw, robot, figure, f"{checkpoint}: CBF feasible at {result['feasible_fraction']:.4%} of {samples} states")
+    typer.echo(f"CBF constraint feasible at {result['feasible_fraction']:.4%} of {result['samples']} states "
+               f"({result['infeasible']} infeasible), worst violation {result['worst_violation']:.4g}, "
+               f"{result['wall_s']:.1f} s")

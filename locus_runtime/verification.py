@@ -1,0 +1,182 @@
+"""Sampling verification of a learned CBF (paper §V-B): is the CBF constraint feasible everywhere?
+
+States are sampled in fresh random environments of the profile's world generator (never the
+training one): `per_env` poses per environment, uniform in the room interior with heading uniform in
+[−π, π), kept only where the TRUE clearance exceeds the collision margin d_c (every state the
+controller may legally be in). At each state the controller's own approximate lookahead gives h and
+h' for every candidate input; the constraint is feasible when some candidate has
+h' ≤ (1 − α_h) h. Reported: the feasible fraction, the worst violation (min over candidates of
+h' − (1 − α_h) h, maximised over states) and where the failures are (clearance, position).
+
+Speed: the grid holds the stop input (0, 0), whose lookahead is the identity, so h' = h and its
+violation is α_h·h — the constraint is feasible wherever h ≤ 0. The full 72-candidate lookahead is
+evaluated only where that bound is not already below −EXACT_BAND; elsewhere the reported violation
+is the bound α_h·h (an upper bound of the exact minimum, which is ≤ −EXACT_BAND there, so
+feasibility and the worst violation are exact whenever the worst violation exceeds −EXACT_BAND).
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from locus_runtime.certificates import StateCertificates
+from locus_runtime.controller import HybridController
+from locus_runtime.dynamics import goal_in_body
+from locus_runtime.lidar import scan_points
+from locus_runtime.lookahead import CandidateEvaluator, CandidateValues, candidate_motions
+from locus_runtime.profiles import RobotProfile
+from locus_runtime.training import state_values
+from locus_runtime.world import Worlds, paper_scenarios
+
+BATCH = 2048  # states per lookahead call
+EXACT_BAND = 0.05  # full lookahead where the stop input's bound α_h·h exceeds −EXACT_BAND
+
+
+@dataclass
+class VerificationSamples:
+    env: np.ndarray  # (N,) environment index
+    poses: np.ndarray  # (N, 3) world pose
+    clearance: np.ndarray  # (N,) true clearance
+    min_violation: np.ndarray  # (N,) min over candidates of h' − (1 − α_h) h; ≤ 0 is feasible
+    h: np.ndarray  # (N,)
+
+
+def sample_states(worlds: Worlds, profile: RobotProfile, per_env: int, rng: np.random.Generator):
+    """per_env poses in each world, uniform over the room, true clearance > collision_margin."""
+    half = profile.world.room_half
+    n_env = len(worlds)
+    poses = np.zeros((n_env, per_env, 3))
+    have = np.zeros(n_env, dtype=np.int64)
+    clearance = np.zeros((n_env, per_env))
+    while (have < per_env).any():
+        cand = rng.uniform(-half, half, (n_env, 2 * per_env, 2))
+        clear = worlds.clearance(cand)
+        for e in np.flatnonzero(have < per_env):
+            ok = np.flatnonzero(clear[e] > profile.collision_margin)[:per_env - have[e]]
+            poses[e, have[e]:have[e] + len(ok), :2] = cand[e, ok]
+            clearance[e, have[e]:have[e] + len(ok)] = clear[e, ok]
+            have[e] += len(ok)
+    poses[..., 2] = rng.uniform(-np.pi, np.pi, (n_env, per_env))
+    env = np.repeat(np.arange(n_env), per_env)
+    return env, poses.reshape(-1, 3), clearance.reshape(-1)
+
+
+def verify(model, profile: RobotProfile, samples: int = 100_000, seed: int = 0, per_env: int = 100,
+           progress=None) -> tuple[dict, VerificationSamples]:
+    """Check CBF feasibility at `samples` states; returns the JSON-ready report and the raw samples."""
+    start = time.perf_counter()
+    rng = np.random.default_rng(seed)
+    per_env = max(1, min(per_env, samples))
+    n_env = -(-samples // per_env)
+    worlds = Worlds(paper_scenarios(n_env, seed, profile.world))
+    env, poses, clearance = sample_states(worlds, profile, per_env, rng)
+    env, poses, clearance = env[:samples], poses[:samples], clearance[:samples]
+    controller = HybridController(profile)
+    motions = candidate_motions(profile.grid(), profile.control_dt)
+    evaluate = CandidateEvaluator(model, motions)
+    state_based = isinstance(model, StateCertificates)
+    has_stop = bool((np.abs(profile.grid()).sum(1) == 0).any())
+    alpha = profile.controller.alpha_h
+    min_viol, h_all = np.empty(len(poses)), np.empty(len(poses))
+    exact = np.zeros(len(poses), dtype=bool)
+    for i in range(0, len(poses), BATCH):
+        sl = slice(i, i + BATCH)
+        goal = goal_in_body(poses[sl], worlds.goals[env[sl]])
+        if state_based:
+            vals = _state_candidate_values(model, poses[sl], worlds.goals[env[sl]], motions, goal)
+            h_all[sl], min_viol[sl], exact[sl] = vals.h, controller.cbf_violation(vals).min(1), True
+        else:
+            points = scan_points(worlds, poses[sl], profile.lidar, env=env[sl])
+            with torch.inference_mode():
+                h = model.h(torch.as_tensor(points, dtype=torch.float32)).numpy().astype(np.float64)
+            h_all[sl], min_viol[sl] = h, alpha * h
+            near = (alpha * h > -EXACT_BAND) | (not has_stop)
+            if near.any():
+                vals = evaluate(points[near], goal[near])
+                min_viol[i + np.flatnonzero(near)] = controller.cbf_violation(vals).min(1)
+            exact[i + np.flatnonzero(near)] = True
+        if progress is not None:
+            progress(min(i + BATCH, len(poses)), len(poses))
+    result = VerificationSamples(env, poses, clearance, min_viol, h_all)
+    out = report(result, profile, seed, n_env, per_env, time.perf_counter() - start)
+    out["exact_lookahead_fraction"] = float(exact.mean())
+    return out, result
+
+
+def _state_candidate_values(model, poses, goal_world, motions, goal) -> CandidateValues:
+    with torch.inference_mode():
+        vals = state_values(model, torch.as_tensor(poses, dtype=torch.float32),
+                            torch.as_tensor(goal_world, dtype=torch.float32),
+                            motions.expand(len(poses), *motions.shape))
+    h, v, hn, vn = (x.numpy().astype(np.float64) for x in vals)
+    return CandidateValues(h, v, hn, vn, np.linalg.norm(goal, axis=1))
+
+
+def report(s: VerificationSamples, profile: RobotProfile, seed: int, n_env: int, per_env: int, wall_s: float) -> dict:
+    fail = s.min_violation > 0
+    safe = s.clearance >= profile.safe_distance
+    top = max(profile.safe_distance, float(s.clearance.max())) + 1e-3  # every sample inside the last bin
+    edges = np.unique(np.round(np.concatenate([
+        np.linspace(profile.collision_margin, profile.safe_distance, 4), np.linspace(profile.safe_distance, top, 8)]), 3))
+    order = np.argsort(-s.min_violation)[:min(int(fail.sum()), 100)]
+    return {
+        "profile": profile.name,
+        "samples": int(len(s.poses)),
+        "environments": int(n_env),
+        "states_per_environment": int(per_env),
+        "seed": int(seed),
+        "sampling": (f"paper_scenarios({n_env}, seed={seed}) of profile {profile.name!r}; {per_env} poses per "
+                     f"environment uniform in the room interior, true clearance > d_c = "
+                     f"{profile.collision_margin} m, heading uniform in [-pi, pi)"),
+        "condition": f"exists candidate u in the {len(profile.grid())}-input grid with h' <= (1 - {profile.controller.alpha_h}) h",
+        "feasible_fraction": float(1 - fail.mean()),
+        "infeasible": int(fail.sum()),
+        "worst_violation": float(s.min_violation.max()),
+        "min_violation_quantiles_upper_bound": {q: float(np.quantile(s.min_violation, float(q)))
+                                    for q in ("0.5", "0.9", "0.99", "0.999")},
+        "h_negative_on_safe_fraction": float((s.h[safe] < 0).mean()) if safe.any() else None,
+        "clearance_histogram": {
+            "bin_edges": edges.tolist(),
+            "all": np.histogram(s.clearance, edges)[0].tolist(),
+            "infeasible": np.histogram(s.clearance[fail], edges)[0].tolist(),
+        },
+        "worst_failures": [{"env": int(s.env[i]), "pose": [round(float(x), 4) for x in s.poses[i]],
+                            "clearance": float(s.clearance[i]), "violation": float(s.min_violation[i])}
+                           for i in order],
+        "wall_s": float(wall_s),
+    }
+
+
+def plot(s: VerificationSamples, profile: RobotProfile, path, title: str = "") -> None:
+    """Scatter of min violation vs clearance (failures in red) and sampled positions (failures marked)."""
+    import matplotlib  # noqa: PLC0415
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt  # noqa: PLC0415
+
+    fail = s.min_violation > 0
+    rng = np.random.default_rng(0)
+    shown = rng.permutation(len(s.poses))[:5000]
+    fig, (ax_v, ax_p) = plt.subplots(1, 2, figsize=(11, 4.5))
+    ax_v.scatter(s.clearance[shown], s.min_violation[shown], s=2, c="tab:blue", alpha=0.4, label="sampled")
+    ax_v.scatter(s.clearance[fail], s.min_violation[fail], s=8, c="tab:red", label=f"infeasible ({fail.sum()})")
+    ax_v.axhline(0, color="k", lw=0.8)
+    ax_v.set_xlabel("true clearance (m)")
+    ax_v.set_ylabel("min over candidates of h' − (1 − α_h) h")
+    ax_v.legend()
+    ax_v.grid(alpha=0.3)
+    ax_p.scatter(s.poses[shown, 0], s.poses[shown, 1], s=2, c=s.clearance[shown], cmap="viridis", alpha=0.5)
+    ax_p.scatter(s.poses[fail, 0], s.poses[fail, 1], s=14, c="tab:red", marker="x", label="infeasible")
+    half = profile.world.room_half
+    ax_p.set_xlim(-half, half)
+    ax_p.set_ylim(-half, half)
+    ax_p.set_aspect("equal")
+    ax_p.set_title("positions (all environments overlaid; colour = clearance)")
+    ax_p.legend(loc="upper right")
+    fig.suptitle(title or f"CBF feasibility: {1 - fail.mean():.4%} of {len(s.poses)} states")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
