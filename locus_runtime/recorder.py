@@ -25,7 +25,7 @@ from typing import Callable, Iterable
 
 from locus_runtime import messages
 from locus_runtime.bags import RECORDING_METADATA
-from locus_runtime.bus import TOPICS, default_endpoint, zenoh_config
+from locus_runtime.bus import TOPICS, default_endpoint, node_key, zenoh_config
 from locus_runtime.mcap_io import DEFAULT_CHUNK_BYTES, DEFAULT_FLUSH_S, McapSink, json_metadata
 
 ROOT_KEY = "locus/**"
@@ -88,6 +88,7 @@ class Recorder:
         self._session = None
         self._subs: list = []
         self._started = 0.0
+        self.robot: str | None = None
         self.stop_event = threading.Event()
 
     # ---- metadata: what produced this recording ----
@@ -103,6 +104,7 @@ class Recorder:
             from locus_runtime.config import to_dict  # noqa: PLC0415
 
             graph = load_graph(self.graph_file)
+            self.robot = graph.robot
             self.sink.add_metadata("locus.graph", {"robot": graph.robot, "profile": graph.profile,
                                                    "file": str(self.graph_file), **json_metadata(to_dict(graph))})
             if self.checkpoint is None and graph.checkpoint:
@@ -123,11 +125,18 @@ class Recorder:
     def start(self) -> None:
         import zenoh  # noqa: PLC0415
 
+        # The receive callback needs the GIL; with the default 5 ms switch interval the writer loop
+        # could hold it long enough for the router's 2-batch queue towards us to fill, and samples
+        # from DROP publishers would then be dropped before they reach us.
+        sys.setswitchinterval(0.0002)
         self._write_metadata()
         self._session = zenoh.open(zenoh_config("client", self.endpoint, self.config_file))
         for key in self.keys:
             self._subs.append(self._session.declare_subscriber(key, self._on_sample))
+        if self.robot is not None:  # visible to `locus nodes` and to a launcher waiting for it
+            self._subs.append(self._session.liveliness().declare_token(node_key(self.robot, "recorder")))
         self._started = time.monotonic()
+        self.log(json.dumps({"event": "ready", "keys": self.keys, "output": str(self.path)}))
 
     def _channel(self, key: str, encoding: str) -> int | None:
         cid = self._channels.get((key, encoding))
@@ -205,12 +214,17 @@ def checkpoint_metadata(path: str | Path) -> dict[str, str]:
             **json_metadata(meta)}
 
 
-def recorder_argv(path: str | Path, endpoint: str, graph_file: str | Path | None = None,
+def recorder_args(path: str | Path, endpoint: str, graph_file: str | Path | None = None,
                   keys: Iterable[str] | None = None) -> list[str]:
-    """Command line that runs `locus record` as its own process (for `locus launch/sim --record`)."""
-    argv = [sys.executable, "-m", "locus_runtime.commands.record", "record", "-o", str(path), "--endpoint", endpoint]
+    """Arguments after `python` that run `locus record` as its own process (`locus launch/sim --record`).
+
+    With a graph the recorder declares the liveliness token `locus/<robot>/@node/recorder` once it
+    is subscribed, so a launcher can wait for it (e.g. list it in sim_world's `start_after`) and
+    lose nothing at the start; stop it with SIGTERM/SIGINT after the nodes to keep their last words.
+    """
+    args = ["-m", "locus_runtime.commands.record", "record", "-o", str(path), "--endpoint", endpoint, "--quiet"]
     if graph_file is not None:
-        argv += ["--graph", str(graph_file)]
+        args += ["--graph", str(graph_file)]
     for k in keys or ():
-        argv += ["--topics", k]
-    return argv
+        args += ["--topics", k]
+    return args

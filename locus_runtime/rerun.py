@@ -22,6 +22,7 @@ from locus_runtime import bags, messages
 from locus_runtime.bags import LidarMount, ScanAdapter, Source, SourceError
 from locus_runtime.controller import EXPLORATORY, MODE_NAMES, HybridController, HybridState
 from locus_runtime.dynamics import goal_in_body
+from locus_runtime.lookahead import CandidateEvaluator, CandidateValues, candidate_motions
 from locus_runtime.profiles import RobotProfile
 
 CERT_TYPE = "locus_msgs/msg/CertificateState"
@@ -44,8 +45,8 @@ class Step:
     """One evaluator + supervisor call: its inputs and what the recording says it produced."""
 
     t_ns: int
-    points: np.ndarray  # (R, 2)
-    goal: np.ndarray  # (2,) robot frame
+    points: np.ndarray | None  # (R, 2); None: the scan was not recorded
+    goal: np.ndarray | None  # (2,) robot frame
     cert: object | None = None
     mode: object | None = None
     cmd: tuple[float, float] | None = None
@@ -148,27 +149,43 @@ def load_session(source: Source, profile: RobotProfile, robot: str | None = None
     if certs:
         modes = _decoded(source, topic("mode", MODE_TYPE, None, "mode"), MODE_TYPE)
         cmds = _decoded(source, topic("cmd_vel", CMD_TYPE, None, "cmd_vel"), CMD_TYPE)
-        mode_by_stamp = {_stamp_ns(m.header.stamp): m for _, m in modes}
-        cmd_by_stamp = {_stamp_ns(m.header.stamp): messages.twist_command(m) for _, m in cmds}
-        # A fresh certificate carries its scan's stamp; a stale one (slow lidar) re-uses the scan
-        # numbered scan_seq by the evaluator, whose numbering the fresh ones tie to ours.
-        unmatched, seq_offset = 0, None
+        # first message per stamp: a supervisor's last words (zero command at teardown) can share the
+        # stamp of the final decision when sim time has stopped
+        mode_by_stamp: dict[int, object] = {}
+        cmd_by_stamp: dict[int, tuple[float, float]] = {}
+        for _, msg in modes:
+            mode_by_stamp.setdefault(_stamp_ns(msg.header.stamp), msg)
+        for _, msg in cmds:
+            cmd_by_stamp.setdefault(_stamp_ns(msg.header.stamp), messages.twist_command(msg))
+        # A fresh certificate carries its scan's stamp; a stale one (slow lidar) re-uses the scan the
+        # evaluator numbered scan_seq, and the fresh ones tie that numbering to the recorded scans.
+        missing, by_time, seq_offset, lost_seqs = 0, 0, None, set()
         for t, cert in certs:
-            i = by_stamp.get(_stamp_ns(cert.header.stamp)) if not cert.stale_scan else None
+            key, seq = _stamp_ns(cert.header.stamp), int(cert.scan_seq)
+            i = None if cert.stale_scan else by_stamp.get(key)
             if i is not None:
-                seq_offset = i - (int(cert.scan_seq) - 1)
-            elif seq_offset is not None and 0 <= int(cert.scan_seq) - 1 + seq_offset < len(scans):
-                i = int(cert.scan_seq) - 1 + seq_offset
-            else:
-                unmatched += 1
+                seq_offset = i - (seq - 1)
+            elif not cert.stale_scan:
+                lost_seqs.add(seq)
+            elif seq not in lost_seqs and seq_offset is not None and 0 <= seq - 1 + seq_offset < len(scans):
+                i = seq - 1 + seq_offset
+            elif seq not in lost_seqs and seq_offset is None:
                 i = _latest_before(scan_times, t)
-                if i is None:
-                    continue
+                by_time += 1
+            if i is None:
+                # the scan this certificate was computed from is not in the recording (a publisher
+                # with DROP congestion control lost it on the way to the recorder): the supervisor
+                # is still re-run, on the recorded certificate values, to keep its memory in step
+                missing += 1
+                steps.append(Step(t, None, None, cert, mode_by_stamp.get(key), cmd_by_stamp.get(key)))
+                continue
             g = np.array([cert.goal_range * math.cos(cert.goal_bearing), cert.goal_range * math.sin(cert.goal_bearing)])
-            key = _stamp_ns(cert.header.stamp)
             steps.append(Step(t, points_of(i), g, cert, mode_by_stamp.get(key), cmd_by_stamp.get(key)))
-        if unmatched:
-            notes.append(f"{unmatched} certificate(s) matched to a scan by receive time, not by stamp/scan_seq")
+        if missing:
+            notes.append(f"{missing} certificate(s) whose scan is missing from the recording: certificates "
+                         "not re-evaluated there, supervisor re-run on the recorded values")
+        if by_time:
+            notes.append(f"{by_time} stale certificate(s) matched to a scan by receive time")
         kind = "recorded_decisions"
     else:
         odoms = _decoded(source, odom_t, bags.ODOM_TYPE)
@@ -204,8 +221,6 @@ class Difference:
 def check_session(session: Session, profile: RobotProfile, model, seed: int = 0, tol: Tolerance = Tolerance(),
                   progress: Callable[[int, int], None] | None = None) -> dict:
     """Re-run every step; the report has `steps`, `compared`, `diverged`, h/V ranges and the differences."""
-    from locus_runtime.lookahead import CandidateEvaluator, candidate_motions  # noqa: PLC0415 - torch
-
     n = len(session.steps)
     report = {"robot": session.robot, "kind": session.kind, "scan_topic": session.scan_topic,
               "lidar_mount": asdict(session.mount), "profile": profile.name, "seed": seed,
@@ -213,11 +228,14 @@ def check_session(session: Session, profile: RobotProfile, model, seed: int = 0,
               "h_range": None, "V_range": None, "modes": {}, "failsafe_skipped": 0,
               "max_abs_diff": {"h": 0.0, "V": 0.0, "h_next": 0.0, "V_next": 0.0, "command": 0.0},
               "mismatches": {"h": 0, "V": 0, "h_next": 0, "V_next": 0, "mode": 0, "index": 0, "command": 0},
-              "command_range": None, "differences": []}
-    if n == 0:
+              "command_range": None, "missing_input": 0, "differences": []}
+    evaluated = [i for i, s in enumerate(session.steps) if s.points is not None]
+    if not evaluated:
         return report
     evaluate = CandidateEvaluator(model, candidate_motions(profile.grid(), profile.control_dt))
-    vals = evaluate(np.stack([s.points for s in session.steps]), np.stack([s.goal for s in session.steps]))
+    vals = evaluate(np.stack([session.steps[i].points for i in evaluated]),
+                    np.stack([session.steps[i].goal for i in evaluated]))
+    row = {step: k for k, step in enumerate(evaluated)}
     controller = HybridController(profile)
     state = HybridState.initial(1)
     rng = np.random.default_rng(seed)
@@ -227,7 +245,11 @@ def check_session(session: Session, profile: RobotProfile, model, seed: int = 0,
     mx = report["max_abs_diff"]
     miss = report["mismatches"]
     for i, s in enumerate(session.steps):
-        v = vals.take(slice(i, i + 1))
+        if s.points is not None:
+            v = vals.take(slice(row[i], row[i] + 1))
+        else:  # input not recorded: decide on the recorded certificates, as the supervisor did
+            report["missing_input"] += 1
+            v = recorded_values(s.cert)
         decision, state = controller.select(v, state, rng)
         commands[i] = decision.u[0]
         mode_counts[MODE_NAMES[int(decision.mode[0])]] += 1
@@ -236,7 +258,7 @@ def check_session(session: Session, profile: RobotProfile, model, seed: int = 0,
         if s.cert is None and s.mode is None and s.cmd is None:
             continue
         diff: dict = {}
-        if s.cert is not None:
+        if s.cert is not None and s.points is not None:
             _compare(diff, mx, miss, "h", v.h[0], s.cert.h, tol.h)
             _compare(diff, mx, miss, "V", v.V[0], s.cert.v, tol.V)
             for name, ours, theirs, t in (("h_next", v.h_next[0], s.cert.h_next, tol.h),
@@ -274,6 +296,12 @@ def check_session(session: Session, profile: RobotProfile, model, seed: int = 0,
     report["unsafe_steps"] = int((vals.h > 0).sum())
     report["exploratory_steps"] = mode_counts[MODE_NAMES[EXPLORATORY]]
     return report
+
+
+def recorded_values(cert) -> CandidateValues:
+    """A recorded CertificateState as the controller's input (batch of one)."""
+    return CandidateValues(np.array([cert.h]), np.array([cert.v]), np.asarray(cert.h_next, dtype=np.float64)[None],
+                           np.asarray(cert.v_next, dtype=np.float64)[None], np.array([cert.goal_range]))
 
 
 def _compare(diff: dict, mx: dict, miss: dict, name: str, ours, theirs, tol: float) -> None:

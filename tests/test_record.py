@@ -69,6 +69,8 @@ def test_round_trip_readable_without_project_code(tmp_path, router, prior_checkp
             mode_pub = bus.publisher("mode", block=True)
             raw_pub = bus.session.declare_publisher("locus/r1/opaque")  # no type: counted, not written
             assert scan_pub.wait_matched(20.0), "recorder never subscribed"
+            with Bus("sim", router) as graph_bus:  # the recorded graph's robot sees the recorder as a node
+                assert "recorder" in graph_bus.alive_nodes()
             odom_pub.wait_matched(5.0)
             mode_pub.wait_matched(5.0)
             for i in range(50):

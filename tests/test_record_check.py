@@ -29,7 +29,7 @@ ROBOT = "sim"
 
 
 def record_session(path, profile, checkpoint, steps=60, lidar_every=2, seed=0, with_decisions=True,
-                   scenario="bug_trap"):
+                   scenario="bug_trap", drop_scans=()):
     model, _ = load_checkpoint(checkpoint, profile)
     evaluate = CandidateEvaluator(model, candidate_motions(profile.grid(), profile.control_dt))
     controller, state, rng = HybridController(profile), HybridState.initial(1), np.random.default_rng(seed)
@@ -61,7 +61,8 @@ def record_session(path, profile, checkpoint, steps=60, lidar_every=2, seed=0, w
             fresh = k % lidar_every == 0
             if fresh:
                 scan = m.laser_scan(t, cast_ranges(worlds, pose[None], profile.lidar)[0], profile.lidar)
-                put("scan", scan, t, 200)
+                if scan_seq + 1 not in drop_scans:  # a scan the recorder never saw
+                    put("scan", scan, t, 200)
                 decoded = m.decode(m.encode(scan), TOPICS["scan"])  # the evaluator sees float32 ranges
                 points = ranges_to_points(m.scan_ranges(decoded, profile.lidar), profile.lidar)
                 scan_seq, scan_t = scan_seq + 1, t
@@ -142,6 +143,17 @@ def test_controller_change_diverges(recording, paper, prior_checkpoint):
     report = _check(recording, changed, prior_checkpoint)
     assert report["diverged"] > 0 and report["mismatches"]["command"] > 0
     assert report["mismatches"]["h"] == 0  # the certificates themselves are unchanged
+
+
+def test_scan_missing_from_recording(tmp_path, paper, prior_checkpoint):
+    """A scan lost on the way to the recorder: that step's certificates cannot be re-evaluated, but the
+    supervisor is re-run on the recorded ones, so the steps after it still compare exactly."""
+    path = tmp_path / "lossy.mcap"
+    record_session(path, paper, prior_checkpoint, drop_scans=(7,))
+    report = _check(path, paper, prior_checkpoint)
+    assert report["missing_input"] == 2  # the fresh certificate of scan 7 and its stale repeat
+    assert report["diverged"] == 0 and report["compared"] == 60
+    assert any("missing from the recording" in note for note in report["notes"])
 
 
 def test_wrong_sampling_seed_diverges(recording, paper, prior_checkpoint):
