@@ -32,9 +32,8 @@ def wall_ranges(rng) -> np.ndarray:
 
 
 def _tf(parent, child, xyz, rpy):
-    from scipy.spatial.transform import Rotation  # noqa: PLC0415 - only for building the test bag
-
-    q = Rotation.from_euler("xyz", rpy).as_quat()
+    (cr, sr), (cp, sp), (cy, sy) = ((math.cos(a / 2), math.sin(a / 2)) for a in rpy)  # fixed-axis roll, pitch, yaw
+    q = (sr * cp * cy - cr * sp * sy, cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy, cr * cp * cy + sr * sp * sy)
     T = m.msg_class("geometry_msgs/msg/TransformStamped")
     return T(header=m.header(0.0, parent), child_frame_id=child, transform=m.msg_class("geometry_msgs/msg/Transform")(
         translation=m.msg_class("geometry_msgs/msg/Vector3")(x=xyz[0], y=xyz[1], z=xyz[2]),
