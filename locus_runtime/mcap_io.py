@@ -314,17 +314,6 @@ def read_messages(path: str | Path, topics: Iterable[str] | None = None, start_n
                                       r.sequence, r.data)
 
 
-def read_metadata(path: str | Path) -> dict[str, dict[str, str]]:
-    return summarize(path).metadata if is_complete(path) else scan_file(path).metadata
-
-
-def read_attachment(path: str | Path, name: str) -> bytes | None:
-    for r in _Tolerant(Path(path)).records():
-        if isinstance(r, Attachment) and r.name == name:
-            return r.data
-    return None
-
-
 def recover(src: str | Path, dst: str | Path, progress: Callable[[int], None] | None = None) -> FileScan:
     """Rewrite everything readable in `src` (up to its last complete chunk) as a clean, indexed file."""
     src, dst = Path(src), Path(dst)
@@ -360,4 +349,4 @@ def json_metadata(data: object) -> dict[str, str]:
 
 
 __all__ = ["McapSink", "RecordedMessage", "FileScan", "TopicStats", "scan_file", "summarize", "is_complete",
-           "read_messages", "read_metadata", "read_attachment", "recover", "json_metadata"]
+           "read_messages", "recover", "json_metadata"]
