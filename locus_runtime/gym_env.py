@@ -13,8 +13,9 @@ a whole episode of it stays below the collision cost and crashing early never pa
 arrival (terminates); −collision_cost when the true clearance drops to `collision_distance`
 (terminates; default the profile's d_c, as the research code's cost); time limit truncates.
 
-By default every episode runs in one fixed training world (`world_seed`) from a random safe start —
-the paper's protocol for learned controllers; `world_seed=None` draws a fresh world per episode.
+By default every episode runs in the one fixed world LOCUS and state_cbf are trained in
+(`training.training_scenario`) from a random safe start — the paper's protocol for learned
+controllers; `world_seed=None` draws a fresh world per episode.
 """
 from __future__ import annotations
 
@@ -27,10 +28,11 @@ from locus_runtime.dynamics import step
 from locus_runtime.evaluation import observe
 from locus_runtime.policy import Observation
 from locus_runtime.profiles import RobotProfile, load_profile
+from locus_runtime.training import TRAIN_ENV_SEED, training_scenario
 from locus_runtime.world import Scenario, Worlds, paper_scenarios
 
 ENV_ID = "locus_runtime/LidarNav-v0"
-TRAIN_WORLD_SEED = 2021  # disjoint from the evaluation seeds (0, 1, …) used by `locus eval`
+TRAIN_WORLD_SEED = TRAIN_ENV_SEED  # the world LOCUS and state_cbf are trained in, not an evaluation seed
 
 
 def world_scale(profile: RobotProfile) -> float:
@@ -66,7 +68,8 @@ class LidarNavEnv(gym.Env):
         self.collision_distance = p.collision_margin if collision_distance is None else collision_distance
         self.goal_reward, self.collision_cost = goal_reward, collision_cost
         self.max_steps = int(round((episode_s or p.episode_s) / p.control_dt))
-        self.fixed = paper_scenarios(1, world_seed, p.world)[0] if world_seed is not None else None
+        self.fixed = training_scenario(p, world_seed) if world_seed is not None else None
+        self._fixed_world = Worlds([self.fixed]) if self.fixed is not None else None
         r = p.lidar.n_rays
         lim = p.lidar.max_range / world_scale(p) + 1.0
         low = np.concatenate([np.full(2 * r, -lim), [0.0, -1.0, -1.0]]).astype(np.float32)
@@ -87,11 +90,10 @@ class LidarNavEnv(gym.Env):
     def _random_start(self) -> tuple[float, float, float]:
         """Uniform start in the fixed world with the generator's start clearance (as paper_scenarios)."""
         cfg = self.profile.world
-        world = Worlds([self.fixed])
         goal = np.asarray(self.fixed.goal)
         while True:
             cand = self.np_random.uniform(-cfg.start_half, cfg.start_half, (64, 2))
-            ok = world.clearance(cand[None])[0] >= cfg.start_clearance
+            ok = self._fixed_world.clearance(cand[None])[0] >= cfg.start_clearance
             ok &= np.linalg.norm(cand - goal, axis=1) >= self.profile.goal_tolerance
             if ok.any():
                 xy = cand[np.argmax(ok)]

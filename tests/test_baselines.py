@@ -8,7 +8,7 @@ import torch
 from typer.testing import CliRunner
 
 from locus_runtime.baselines import NAMES, make
-from locus_runtime.baselines.dwa import DWAPolicy
+from locus_runtime.baselines.dwa import DWAConfig, DWAPolicy
 from locus_runtime.baselines.mpc import MPCPolicy
 from locus_runtime.baselines.ppo import PPOPolicy
 from locus_runtime.baselines.state_cbf import StateCBFPolicy
@@ -123,7 +123,7 @@ def test_model_based_baselines_thread_the_gap(name, paper):
 
 def test_dwa_stays_in_dynamic_window(paper, batch):
     obs, idx = batch
-    dwa = DWAPolicy(paper)
+    dwa = DWAPolicy(paper, DWAConfig(accel_time_s=1.0))  # a window narrower than the limits
     dwa.reset(len(idx), 0)
     prev = np.zeros((len(idx), 2))
     dv = (paper.v_max - paper.v_min) / dwa.cfg.accel_time_s * paper.control_dt
@@ -201,3 +201,28 @@ def test_train_ppo_command_writes_policy_and_record(tmp_path, paper):
     assert within_limits(make("ppo", paper, tmp_path / "ppo.zip").act(
         Observation(np.full((1, 32, 2), 20.0), np.array([[1.0, 1.0]]), np.zeros((1, 3)), np.zeros((1, 2))),
         np.array([0])), paper)
+
+
+def test_state_cbf_agrees_with_the_training_lookahead(paper, batch, state_checkpoint):
+    """The policy's h(x'), V' are what training optimised (training.state_values)."""
+    from locus_runtime.training import state_values
+
+    obs, idx = batch
+    policy = StateCBFPolicy(paper, state_checkpoint)
+    vals = policy.values(obs)
+    motion = torch.as_tensor(policy.motions, dtype=torch.float32).expand(len(idx), -1, -1)
+    with torch.no_grad():
+        h, V, hn, vn = state_values(policy.model, torch.as_tensor(obs.pose, dtype=torch.float32),
+                                    torch.as_tensor(obs.goal_world, dtype=torch.float32), motion)
+    for ours, theirs in ((vals.h, h), (vals.V, V), (vals.h_next, hn), (vals.V_next, vn)):
+        np.testing.assert_allclose(ours, theirs.numpy(), rtol=1e-4, atol=1e-4)
+
+
+def test_shipped_ppo_policy_and_its_record(paper):
+    from locus_runtime.baselines.ppo import default_model_path
+
+    meta = json.loads(default_model_path(paper).with_suffix(".json").read_text())
+    assert meta["command"].startswith("locus train-ppo") and meta["timesteps"] >= 1_000_000
+    assert meta["seed"] == 0 and meta["world_seed"] is not None
+    obs = Observation(np.full((2, 32, 2), 20.0), np.array([[3.0, 0.0], [0.0, -3.0]]), np.zeros((2, 3)), np.zeros((2, 2)))
+    assert within_limits(make("ppo", paper).act(obs, np.arange(2)), paper)

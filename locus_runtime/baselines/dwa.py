@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from locus_runtime.baselines.scan_geometry import distance_to_segments, scan_segments
+from locus_runtime.baselines.scan_geometry import distance_to_segments, nearest_segments, scan_segments
 from locus_runtime.dynamics import arc_motion
 from locus_runtime.policy import Observation
 from locus_runtime.profiles import RobotProfile
@@ -31,11 +31,11 @@ class DWAConfig:
     n_omega: int = 31
     horizon_s: float = 1.0  # arc length simulated for scoring and collision checking
     n_samples: int = 10  # points per simulated arc
-    accel_time_s: float = 0.2  # time to go from 0 to the limit: a_v = v_max / t, a_ω = ω_max / t
+    accel_time_s: float = 0.1  # time to go from 0 to the limit: a_v = v_max / t, a_ω = ω_max / t
     w_heading: float = 1.0
     w_progress: float = 2.0
     w_clearance: float = 0.5
-    w_velocity: float = 0.2
+    w_velocity: float = 0.5
     clearance_cap: float = 1.0  # clearance beyond this scores no better (m)
 
 
@@ -72,6 +72,8 @@ class DWAPolicy:
         times = c.horizon_s * np.arange(1, c.n_samples + 1) / c.n_samples
         arcs = arc_motion(u[:, :, None, :], times[None, None, :])  # B, K, S, 3
         segs, _ = scan_segments(points, p)
+        # farther segments cannot change the verdict or the (capped) clearance score
+        segs = nearest_segments(segs, p.v_max * c.horizon_s + max(c.clearance_cap, p.collision_margin))
         clear_arc = distance_to_segments(arcs[..., :2], segs).min(-1)  # B, K
         clear_now = distance_to_segments(np.zeros((len(points), 1, 2)), segs)[:, 0]
         ok = clear_arc >= np.minimum(p.collision_margin, clear_now - 1e-3)[:, None]

@@ -46,7 +46,7 @@ class MPCConfig:
     flip_s: float = 4.0  # following this long without leaving → try the other side
     n_v: int = 9  # execution grid of constant-input arcs
     n_omega: int = 41
-    heading_weight: float = 0.05  # m² per unit (1 − cos) of heading error to the last waypoint
+    heading_weight: float = 0.2  # m² per unit (1 − cos) of heading error to the last waypoint
 
 
 class MPCPolicy:

@@ -36,5 +36,21 @@ def distance_to_segments(query: np.ndarray, segments: np.ndarray) -> np.ndarray:
     a, e = segments[:, None, :, 0], segments[:, None, :, 1]
     ab = e - a
     t = np.clip(((q - a) * ab).sum(-1) / np.maximum((ab * ab).sum(-1), 1e-12), 0.0, 1.0)
-    d = np.linalg.norm(q - (a + t[..., None] * ab), axis=-1).min(-1)
-    return d.reshape(query.shape[:-1])
+    diff = q - (a + t[..., None] * ab)
+    d2 = np.einsum("...i,...i->...", diff, diff).min(-1)
+    return np.sqrt(d2).reshape(query.shape[:-1])
+
+
+def nearest_segments(segments: np.ndarray, reach: float) -> np.ndarray:
+    """The segments (B, S', 2, 2) that can come within `reach` of the robot, nearest first.
+
+    S' is the most any robot in the batch has within reach (at least 1), so distances from
+    queries within the reach to the kept segments are exact up to the reach.
+    """
+    a, e = segments[..., 0, :], segments[..., 1, :]
+    ab = e - a
+    t = np.clip((-a * ab).sum(-1) / np.maximum((ab * ab).sum(-1), 1e-12), 0.0, 1.0)
+    d = np.linalg.norm(a + t[..., None] * ab, axis=-1)  # B, S: segment distance from the robot
+    keep = max(int((d <= reach).sum(1).max()), 1)
+    order = np.argsort(d, axis=1)[:, :keep]
+    return np.take_along_axis(segments, order[:, :, None, None], axis=1)
