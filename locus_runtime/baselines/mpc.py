@@ -22,6 +22,7 @@ poses a different problem): the base centre does not move, so the fallback canno
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -148,7 +149,9 @@ class MPCPolicy:
         why = "no solver"
         for solver in self.solvers:
             try:
-                problem.solve(solver=solver)
+                with warnings.catch_warnings():  # "optimal_inaccurate" is accepted, not worth a warning
+                    warnings.simplefilter("ignore", UserWarning)
+                    problem.solve(solver=solver)
             except self.cp.error.SolverError as exc:
                 why = str(exc)
                 continue
