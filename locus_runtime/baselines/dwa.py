@@ -66,8 +66,8 @@ class DWAPolicy:
         grid = np.stack(np.broadcast_arrays(v[:, :, None], w[:, None, :]), -1)
         return grid.reshape(len(last), -1, 2)
 
-    def scores(self, points: np.ndarray, goal: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Objective (B, K) (−inf where inadmissible) and clearance now (B,) for candidates u (B, K, 2)."""
+    def scores(self, points: np.ndarray, goal: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """Objective (B, K) of candidates u (B, K, 2); −inf where inadmissible."""
         p, c = self.profile, self.cfg
         times = c.horizon_s * np.arange(1, c.n_samples + 1) / c.n_samples
         arcs = arc_motion(u[:, :, None, :], times[None, None, :])  # B, K, S, 3
@@ -88,7 +88,7 @@ class DWAPolicy:
         velocity = u[..., 0] / p.v_max
         score = (c.w_heading * heading + c.w_progress * progress + c.w_clearance * clearance
                  + c.w_velocity * velocity)
-        return np.where(ok, score, -np.inf), clear_now
+        return np.where(ok, score, -np.inf)
 
     def act(self, obs: Observation, idx: np.ndarray) -> np.ndarray:
         p = self.profile
@@ -98,7 +98,7 @@ class DWAPolicy:
         out = np.empty((len(idx), 2))
         for s in range(0, len(idx), CHUNK):
             blk = slice(s, s + CHUNK)
-            score, _ = self.scores(points[blk], goal[blk], u[blk])
+            score = self.scores(points[blk], goal[blk], u[blk])
             best = score.argmax(1)
             out[blk] = u[blk][np.arange(len(best)), best]
             stuck = ~np.isfinite(score).any(1)
