@@ -4,7 +4,13 @@ Nodes are started with subprocess (fork + exec: nothing of the launcher's state,
 inherited — REFERENCE §4 pitfall 2) in their own process group, after the router accepts
 connections. Each child asks the kernel to SIGTERM it if the launcher dies (`node.die_with_parent`),
 so even a SIGKILLed launcher leaves no orphans. `stop()` sends SIGTERM (nodes close their Zenoh
-sessions), waits, then SIGKILLs stragglers — children first, the router last.
+sessions), waits, then SIGKILLs stragglers — the nodes first, then the recorder (so it keeps
+their last messages), the router last.
+
+With `record=FILE` the launcher also runs `locus record` as its own process (`recorder.recorder_args`)
+between the router and the nodes: it waits for the recorder's `ready` line before starting them, and
+adds `recorder` to every node's `start_after` list (sim_world's: the sim clock starts only once the
+recorder's liveliness token is up), so a recording misses nothing at the start.
 """
 from __future__ import annotations
 
@@ -22,9 +28,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
-from locus_runtime.node import PARENT_ENV, BusConfig, GraphConfig, graph_to_yaml, validate_graph
+from locus_runtime.node import PARENT_ENV, BusConfig, GraphConfig, NodeSpec, graph_to_yaml, validate_graph
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
+RECORDER = "recorder"
 
 
 def free_port(host: str = "127.0.0.1") -> int:
@@ -70,6 +77,17 @@ def format_line(name: str, line: str) -> str:
     return f"[{name}] {tag}{event} {extra}".rstrip()
 
 
+def is_ready_line(line: str) -> bool:
+    """A JSON log line with event `ready` (nodes, router and recorder all log one)."""
+    if '"ready"' not in line:
+        return False
+    try:
+        rec = json.loads(line)
+    except ValueError:
+        return False
+    return isinstance(rec, dict) and rec.get("event") == "ready"
+
+
 @dataclass
 class Proc:
     name: str
@@ -77,6 +95,7 @@ class Proc:
     tail: deque = field(default_factory=lambda: deque(maxlen=40))
     reader: threading.Thread | None = None
     reported: bool = False
+    ready: threading.Event = field(default_factory=threading.Event)  # logged its `ready` event
 
     @property
     def pid(self) -> int:
@@ -87,10 +106,13 @@ class Launcher:
     """Start / watch / stop one graph. `sink(line)` receives every prefixed log line."""
 
     def __init__(self, graph: GraphConfig, sink: Callable[[str], None] | None = None, run_dir: str | Path | None = None,
-                 python: str = sys.executable):
+                 python: str = sys.executable, record: str | Path | None = None):
         validate_graph(graph)
         endpoint = resolve_endpoint(graph.bus.endpoint)
         self.graph = graph.replace(bus=BusConfig(endpoint, graph.bus.router_config, graph.bus.client_config))
+        self.record = Path(record).resolve() if record else None
+        if self.record is not None:
+            self.graph = with_start_after(self.graph, RECORDER)
         self.sink = sink or (lambda line: print(line, file=sys.stderr, flush=True))
         self.run_dir = Path(run_dir) if run_dir else Path(tempfile.mkdtemp(prefix="locus-run-"))
         self.run_dir.mkdir(parents=True, exist_ok=True)
@@ -118,12 +140,14 @@ class Launcher:
         for line in proc.popen.stdout:
             line = line.rstrip("\n")
             proc.tail.append(line)
+            if not proc.ready.is_set() and is_ready_line(line):
+                proc.ready.set()
             formatted = format_line(proc.name, line)
             self.lines.append(formatted)
             self.sink(formatted)
 
     def start(self, timeout: float = 20.0) -> None:
-        """Router first (wait until it accepts), then every node in graph order."""
+        """Router first (wait until it accepts), the recorder if any (wait until ready), then every node."""
         self.graph_path.write_text(graph_to_yaml(self.graph))
         router_args = ["-m", "nodes.router", "--endpoint", self.endpoint]
         if self.graph.bus.router_config:
@@ -133,6 +157,16 @@ class Launcher:
             self.stop()
             raise RuntimeError(f"the Zenoh router did not listen on {self.endpoint} within {timeout} s:\n"
                                + "\n".join(self.procs[0].tail))
+        if self.record is not None:
+            from locus_runtime.recorder import recorder_args  # noqa: PLC0415
+
+            self.record.parent.mkdir(parents=True, exist_ok=True)
+            rec = self._spawn(RECORDER, recorder_args(self.record, self.endpoint, self.graph_path))
+            deadline = time.monotonic() + timeout
+            while not rec.ready.wait(0.05):
+                if rec.popen.poll() is not None or time.monotonic() > deadline:
+                    self.stop()
+                    raise RuntimeError(f"the recorder did not start within {timeout} s:\n" + "\n".join(rec.tail))
         for name in self.graph.nodes:
             self._spawn(name, ["-m", self.graph.module_of(name), "--config", str(self.graph_path), "--name", name])
 
@@ -148,10 +182,14 @@ class Launcher:
         return out
 
     def stop(self, timeout: float = 5.0) -> dict[str, int]:
-        """SIGTERM the nodes, then the router; SIGKILL whatever is left after `timeout`. Returns exit codes."""
-        nodes = [p for p in self.procs if p.name != "router"]
+        """SIGTERM the nodes, then the recorder, then the router; SIGKILL whatever is left after `timeout`.
+
+        Returns exit codes. The recorder outlives the nodes so their last words are in the file.
+        """
+        nodes = [p for p in self.procs if p.name not in ("router", RECORDER)]
+        recorders = [p for p in self.procs if p.name == RECORDER]
         routers = [p for p in self.procs if p.name == "router"]
-        for group in (nodes, routers):
+        for group in (nodes, recorders, routers):
             for proc in group:
                 if proc.popen.poll() is None:
                     try:
@@ -171,6 +209,10 @@ class Launcher:
                 proc.reader.join(timeout=1.0)
         return {p.name: p.popen.returncode for p in self.procs}
 
+    def nodes_exited(self) -> bool:
+        """Every graph node has exited (the router and recorder are infrastructure)."""
+        return all(p.popen.poll() is not None for p in self.procs if p.name not in ("router", RECORDER))
+
     def pids(self) -> dict[str, int]:
         return {p.name: p.pid for p in self.procs}
 
@@ -180,3 +222,14 @@ class Launcher:
 
     def __exit__(self, *exc) -> None:
         self.stop()
+
+
+def with_start_after(graph: GraphConfig, name: str) -> GraphConfig:
+    """`graph` with `name` added to every node's `start_after` parameter (nodes without one unchanged)."""
+    nodes = {}
+    for node, spec in graph.nodes.items():
+        after = spec.params.get("start_after")
+        if isinstance(after, list) and name not in after:
+            spec = NodeSpec(spec.module, spec.required, {**spec.params, "start_after": [*after, name]})
+        nodes[node] = spec
+    return graph.replace(nodes=nodes)

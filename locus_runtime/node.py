@@ -234,6 +234,7 @@ class Node:
         self.profile = load_profile(graph.profile)
         self.stop_event = threading.Event()
         self.counters = Counters()
+        self.publishers: dict = {}  # topic → Publisher, for the `sent` counts in the shutdown log
         self.lock = threading.RLock()  # held by every handler and tick: nodes are single-threaded in effect
         self.bus = Bus(graph.robot, endpoint or graph.bus.endpoint, config_file=graph.bus.client_config)
         self.clock = Clock(self.bus, graph.use_sim_time)
@@ -247,7 +248,9 @@ class Node:
     # ---- bus helpers ----
 
     def publisher(self, topic: str, **kw):
-        return self.bus.publisher(topic, **kw)
+        pub = self.bus.publisher(topic, **kw)
+        self.publishers[topic] = pub
+        return pub
 
     def subscribe(self, topic: str, handler: Callable[[Any, RawSample], None], typename: str | None = None) -> None:
         """Decode samples of `topic` and call handler(msg, raw) under the node lock.
@@ -304,7 +307,8 @@ class Node:
                 self.teardown()
             finally:
                 self.bus.close()
-                self.log("shutdown", counters=self.counters.snapshot(), session_closed=self.bus.closed)
+                self.log("shutdown", counters=self.counters.snapshot(),
+                         sent={t: p.sent for t, p in self.publishers.items()}, session_closed=self.bus.closed)
 
     def spin(self) -> None:
         if self.rate_hz <= 0:

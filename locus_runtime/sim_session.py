@@ -57,10 +57,12 @@ class SimOutcome:
     dead_nodes: list[str] = field(default_factory=list)
     exit_codes: dict[str, int] = field(default_factory=dict)
     trajectory: list[list[float]] = field(default_factory=list)  # [t, x, y, θ, mode]
+    node_counters: dict[str, dict] = field(default_factory=dict)  # node → its shutdown log's received / sent
 
     def summary(self) -> dict:
         out = asdict(self)
         out.pop("trajectory")
+        out.pop("node_counters")
         return out
 
 
@@ -107,12 +109,14 @@ def status_line(watch: _Watch) -> str:
 
 def run_sim(graph: GraphConfig, timeout_s: float, run_dir: str | Path, sink: Callable[[str], None] | None = None,
             on_status: Callable[[str], None] | None = None, startup_s: float = 60.0,
-            status_every_s: float = 0.25) -> SimOutcome:
-    """Launch `graph`, wait for goal / collision / `timeout_s` of sim time, stop every process."""
+            status_every_s: float = 0.25, record: str | Path | None = None) -> SimOutcome:
+    """Launch `graph`, wait for goal / collision / `timeout_s` of sim time, stop every process.
+
+    With `record`, the whole bus is recorded to that MCAP file (the launcher's recorder process)."""
     from locus_runtime.world import load_scenario  # noqa: PLC0415
 
     scenario = load_scenario(graph.scenario)
-    launcher = Launcher(graph, sink=sink, run_dir=run_dir)
+    launcher = Launcher(graph, sink=sink, run_dir=run_dir, record=record)
     watch = _Watch()
     wall0 = time.monotonic()
     end_reason = "stopped"
@@ -154,6 +158,7 @@ def run_sim(graph: GraphConfig, timeout_s: float, run_dir: str | Path, sink: Cal
                 on_status(status_line(watch))
     finally:
         codes = launcher.stop()
+    counters = {name: {k: rec[k] for k in ("counters", "sent") if k in rec} for name, rec in shutdown_records(launcher).items()}
     with watch.lock:
         s = watch.status
         traj = list(watch.trajectory)
@@ -165,12 +170,26 @@ def run_sim(graph: GraphConfig, timeout_s: float, run_dir: str | Path, sink: Cal
         min_clearance_m=float(s.min_clearance) if s is not None else float("nan"),
         mode_switches=int(switches), sim_time_s=float(s.sim_time) if s is not None else 0.0,
         scenario=scenario.name, profile=graph.profile, wall_s=time.monotonic() - wall0, end_reason=end_reason,
-        dead_nodes=dead, exit_codes=codes, trajectory=traj)
+        dead_nodes=dead, exit_codes=codes, trajectory=traj, node_counters=counters)
+
+
+def shutdown_records(launcher: Launcher) -> dict[str, dict]:
+    """Each process's `shutdown` log record (counters of received / malformed / dropped, and sent)."""
+    out = {}
+    for proc in launcher.procs:
+        for line in proc.tail:
+            try:
+                rec = json.loads(line)
+            except ValueError:
+                continue
+            if isinstance(rec, dict) and rec.get("event") == "shutdown":
+                out[proc.name] = rec
+    return out
 
 
 def save_outcome(outcome: SimOutcome, json_path: Path, png_path: Path | None, scenario, goal_tolerance: float) -> None:
     json_path.parent.mkdir(parents=True, exist_ok=True)
-    data = outcome.summary() | {"trajectory": outcome.trajectory}
+    data = outcome.summary() | {"node_counters": outcome.node_counters, "trajectory": outcome.trajectory}
     json_path.write_text(json.dumps(data, indent=2))
     if png_path is None:
         return

@@ -90,16 +90,20 @@ class Supervisor(Node):
         if not self.failsafe_reason:
             self.log("failsafe", level="warn", reason=reason)
         self.failsafe_reason = reason
-        self.pub_cmd.put(m.twist_stamped(now, 0.0, 0.0))
+        self.publish_failsafe(now, reason)
+
+    def publish_failsafe(self, stamp: float, reason: str) -> None:
+        """Zero command + mode FAILSAFE: a recording shows why the robot stopped (and `locus check` skips it)."""
+        self.pub_cmd.put(m.twist_stamped(stamp, 0.0, 0.0))
         self.pub_mode.put(m.make(
-            "locus_msgs/msg/ModeState", now, "base_link", mode=FAILSAFE, mode_name="failsafe",
+            "locus_msgs/msg/ModeState", stamp, "base_link", mode=FAILSAFE, mode_name="failsafe",
             h0=float(self.state.h0[0]), v0=float(self.state.V0[0]), chosen_index=-1, command_v=0.0,
             command_omega=0.0, cbf_feasible=False, cbf_ok=False, switched=False, at_goal=False,
             failsafe_reason=reason))
 
     def teardown(self) -> None:
         if hasattr(self, "pub_cmd") and not self.bus.closed:
-            self.pub_cmd.put(m.twist_stamped(self.clock.now(), 0.0, 0.0))
+            self.publish_failsafe(self.clock.now(), "shutdown")
 
 
 NODE = Supervisor

@@ -3,13 +3,18 @@
 Starts a router + certificate_evaluator + supervisor + motor_bridge + fault_monitor on wall time,
 plays lidar scans (ray cast in random paper worlds) at `rate_hz`, and reads the motor bridge's own
 measurement (`wheel_cmd.source_age_ms`: CLOCK_MONOTONIC at the bridge minus the scan's publish time,
-carried through every hop as the sample attachment). Run: `locus bench latency --json PATH` or
-`python -m tools.bench_latency`.
+carried through every hop as the sample attachment). Stages seen by the benchmark's own
+subscriber (which adds its own wake-up): scan → certificates, scan → cmd_vel; plus the evaluator's
+compute time and how many certificates it sent per scan (1 = no stale re-evaluations). The load
+average is part of the result: on a shared machine the numbers mean little without it. With
+`record`, the graph runs with its recorder (`locus launch --record`) attached. Run:
+`locus bench latency --json PATH` or `python -m tools.bench_latency`.
 """
 from __future__ import annotations
 
 import json
 import math
+import os
 import sys
 import tempfile
 import threading
@@ -34,7 +39,7 @@ def _checkpoint(profile, checkpoint, tmp: Path) -> tuple[Path, str]:
 
 
 def run(samples: int = 300, rate_hz: float = 10.0, checkpoint=None, warmup: int = 10, profile_name: str = "paper",
-        sink=None) -> dict:
+        sink=None, record: str | Path | None = None) -> dict:
     from locus_runtime import messages as m  # noqa: PLC0415
     from locus_runtime.bus import Bus  # noqa: PLC0415
     from locus_runtime.launcher import Launcher  # noqa: PLC0415
@@ -72,21 +77,29 @@ def run(samples: int = 300, rate_hz: float = 10.0, checkpoint=None, warmup: int 
                 held[stamp] = msg.source_age_ms
                 seen_at_bench[stamp] = (raw.recv_ns - sent[stamp]) / 1e6
 
-    stage_cert, compute = [], []  # scan → certificates seen here, evaluator compute time
+    stage_cert, stage_cmd, compute = [], [], []  # scan → certificates / cmd_vel seen here, evaluator compute
+    n_certs = [0]
 
     def on_cert(raw):
         msg = raw.decode("locus_msgs/msg/CertificateState")
-        if raw.origin_ns is not None and not msg.stale_scan:
-            with lock:
+        with lock:
+            n_certs[0] += 1
+            if raw.origin_ns is not None and not msg.stale_scan:
                 stage_cert.append((raw.recv_ns - raw.origin_ns) / 1e6)
                 compute.append(msg.compute_ms)
 
-    launcher = Launcher(graph, sink=sink or (lambda line: None), run_dir=tmp)
+    def on_cmd(raw):
+        if raw.origin_ns is not None:
+            with lock:
+                stage_cmd.append((raw.recv_ns - raw.origin_ns) / 1e6)
+
+    launcher = Launcher(graph, sink=sink or (lambda line: None), run_dir=tmp, record=record)
     launcher.start()
     try:
         with Bus(graph.robot, launcher.endpoint) as bus:
             bus.subscribe("wheel_cmd", on_wheel)
             bus.subscribe("certificates", on_cert)
+            bus.subscribe("cmd_vel", on_cmd)
             pub_scan = bus.publisher("scan")
             pub_goal = bus.publisher("goal_relative")
             deadline = time.monotonic() + 60
@@ -96,6 +109,8 @@ def run(samples: int = 300, rate_hz: float = 10.0, checkpoint=None, warmup: int 
                 time.sleep(0.1)
             pub_scan.wait_matched(5.0)
             pub_goal.wait_matched(5.0)
+            with lock:
+                n_certs[0] = 0
             period = 1.0 / rate_hz
             next_t = time.monotonic()
             for i in range(samples + warmup):
@@ -117,6 +132,7 @@ def run(samples: int = 300, rate_hz: float = 10.0, checkpoint=None, warmup: int 
             time.sleep(0.5)
     finally:
         launcher.stop()
+    load = [round(x, 2) for x in os.getloadavg()]
     with lock:
         lat = np.array([held[s] for s in sorted(held)])
         bench_seen = np.array([seen_at_bench[s] for s in sorted(held)])
@@ -130,13 +146,21 @@ def run(samples: int = 300, rate_hz: float = 10.0, checkpoint=None, warmup: int 
         "lost": samples - int(lat.size),
         "rate_hz": rate_hz,
         "bench_observed_p50_ms": float(np.percentile(bench_seen, 50)) if lat.size else float("nan"),
-        "scan_to_certificates_p50_ms": float(np.median(stage_cert[warmup:])) if len(stage_cert) > warmup else None,
-        "evaluator_compute_p50_ms": float(np.median(compute[warmup:])) if len(compute) > warmup else None,
+        "scan_to_certificates_p50_ms": _median(stage_cert[warmup:]),
+        "scan_to_cmd_vel_p50_ms": _median(stage_cmd[warmup:]),
+        "evaluator_compute_p50_ms": _median(compute[warmup:]),
+        "certificates_per_scan": round(n_certs[0] / (samples + warmup), 3),
+        "loadavg": load,
+        "recorder": record is not None,
         "checkpoint": ckpt_kind,
         "what": "scan publish → motor_bridge holding the command (evaluator, supervisor, bridge: 3 hops via router)",
         "all_ms": lat.round(4).tolist(),
     }
     return result
+
+
+def _median(xs: list[float]) -> float | None:
+    return float(np.median(xs)) if xs else None
 
 
 if __name__ == "__main__":

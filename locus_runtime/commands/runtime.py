@@ -46,6 +46,7 @@ def sim(
     graph: Path = typer.Option(Path(DEFAULT_GRAPH), help="graph YAML"),
     out: Optional[Path] = typer.Option(None, help="run folder (default: runs/sim/<scenario>-<time>)"),
     headless: bool = typer.Option(False, help="no live status line: plain progress lines (for CI / logs)"),
+    record: Optional[Path] = typer.Option(None, help="record the whole bus to this MCAP file (`locus check` re-runs it)"),
     verbose: bool = typer.Option(False, "-v", "--verbose", help="stream every node's log lines"),
 ):
     """Drive the simulated robot to its goal across the real node processes; print and save the outcome."""
@@ -93,12 +94,12 @@ def sim(
             if time.monotonic() - last[0] >= 1.0:
                 last[0] = time.monotonic()
                 console.print(line, highlight=False, soft_wrap=True)
-        outcome = run_sim(g, limit, run_dir, sink=sink, on_status=show)
+        outcome = run_sim(g, limit, run_dir, sink=sink, on_status=show, record=record)
     else:
         from rich.live import Live  # noqa: PLC0415
 
         with Live(console=console, refresh_per_second=8, transient=False) as live:
-            outcome = run_sim(g, limit, run_dir, sink=sink, on_status=lambda s: live.update(s))
+            outcome = run_sim(g, limit, run_dir, sink=sink, on_status=lambda s: live.update(s), record=record)
     log_file.close()
     json_out = json_path or run_dir / "outcome.json"
     png_out = png or run_dir / "trajectory.png"
@@ -109,6 +110,8 @@ def sim(
     console.print(f"{verdict}{when} — min clearance {outcome.min_clearance_m:.3f} m, "
                   f"{outcome.mode_switches} mode switches, {outcome.wall_s:.1f} s wall")
     console.print(f"outcome {json_out}\ntrajectory {png_out}", highlight=False)
+    if record:
+        console.print(f"recording {record} (re-run it: locus check {record})", highlight=False)
     print(json.dumps(outcome.summary()))
     raise typer.Exit(0 if outcome.reached and not outcome.collided else 1)
 
@@ -117,6 +120,7 @@ def sim(
 def launch(
     graph: Path = typer.Argument(..., help="graph YAML (configs/sim.yaml, configs/turtlebot3_burger.yaml, …)"),
     out: Optional[Path] = typer.Option(None, help="run folder for the resolved graph (default: a temp folder)"),
+    record: Optional[Path] = typer.Option(None, help="record the whole bus to this MCAP file"),
 ):
     """Start the router and every node of GRAPH, stream their logs; Ctrl-C stops everything cleanly."""
     from locus_runtime.launcher import Launcher  # noqa: PLC0415
@@ -124,7 +128,7 @@ def launch(
     from locus_runtime.sim_session import write_endpoint  # noqa: PLC0415
 
     g = load_graph(graph)
-    launcher = Launcher(g, run_dir=out)
+    launcher = Launcher(g, run_dir=out, record=record)
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
@@ -135,7 +139,7 @@ def launch(
     try:
         while not stop.wait(0.2):
             launcher.dead()  # reports each node that exits, with its code
-            if all(p.popen.poll() is not None for p in launcher.procs if p.name != "router"):
+            if launcher.nodes_exited():
                 print("[launcher] every node has exited", file=sys.stderr)
                 break
     finally:
@@ -258,11 +262,12 @@ def bench_latency(
     rate: float = typer.Option(10.0, help="scan rate (Hz)"),
     checkpoint: Optional[Path] = typer.Option(None, help="checkpoint (default: the shipped one, else untrained weights)"),
     json_path: Optional[Path] = typer.Option(None, "--json", help="write the numbers as JSON"),
+    record: Optional[Path] = typer.Option(None, help="run the graph with its recorder writing this MCAP file"),
 ):
     """Scan published → motor bridge holding the resulting command, across the real processes."""
     from tools.bench_latency import run  # noqa: PLC0415
 
-    result = run(samples=samples, rate_hz=rate, checkpoint=checkpoint)
+    result = run(samples=samples, rate_hz=rate, checkpoint=checkpoint, record=record)
     print(json.dumps({k: v for k, v in result.items() if k != "all_ms"}, indent=2))
     if json_path:
         json_path.parent.mkdir(parents=True, exist_ok=True)
