@@ -30,7 +30,7 @@ def plot_losses(history: list[dict], path: Path, title: str) -> None:
         ax.set_title(name)
         ax.legend()
         ax.grid(alpha=0.3)
-    fig.suptitle(title)
+    fig.suptitle(title, fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
