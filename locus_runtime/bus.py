@@ -63,13 +63,16 @@ def default_endpoint() -> str:
     return os.environ.get(ENDPOINT_ENV, DEFAULT_ENDPOINT)
 
 
-def zenoh_config(mode: str, endpoint: str, config_file: str | Path | None = None):
-    """zenoh.Config from the JSON5 file for `mode` with the endpoint set (listen for a router)."""
+def zenoh_config(mode: str, endpoint: str, config_file: str | Path | None = None, overrides: dict | None = None):
+    """zenoh.Config from the JSON5 file for `mode` with the endpoint set (listen for a router);
+    `overrides` maps config paths (e.g. `qos/network`) to values."""
     import zenoh  # noqa: PLC0415
 
     path = Path(config_file) if config_file else ZENOH_CONFIG_DIR / f"{mode}.json5"
     conf = zenoh.Config.from_file(str(path))
     conf.insert_json5("listen/endpoints" if mode == "router" else "connect/endpoints", json.dumps([endpoint]))
+    for key, value in (overrides or {}).items():
+        conf.insert_json5(key, json.dumps(value))
     return conf
 
 
@@ -150,13 +153,13 @@ class Bus:
     """One Zenoh session for one robot's namespace. Always close it (or use `with`)."""
 
     def __init__(self, robot: str, endpoint: str | None = None, mode: str = "client",
-                 config_file: str | Path | None = None):
+                 config_file: str | Path | None = None, overrides: dict | None = None):
         import zenoh  # noqa: PLC0415
 
         self.robot = robot
         self.endpoint = endpoint or default_endpoint()
         self._zenoh = zenoh
-        self.session = zenoh.open(zenoh_config(mode, self.endpoint, config_file))
+        self.session = zenoh.open(zenoh_config(mode, self.endpoint, config_file, overrides))
         self._entities: list = []
         self.closed = False
 

@@ -10,12 +10,15 @@ their last messages), the router last.
 With `record=FILE` the launcher also runs `locus record` as its own process (`recorder.recorder_args`)
 between the router and the nodes: it waits for the recorder's `ready` line before starting them, and
 adds `recorder` to every node's `start_after` list (sim_world's: the sim clock starts only once the
-recorder's liveliness token is up), so a recording misses nothing at the start.
+recorder's liveliness token is up), so a recording misses nothing at the start. The router sends
+to the recorder's session (its id fixed by the launcher) without the express flag: samples pile up in
+batches while the recorder lags, so none are dropped, and the control links stay express.
 """
 from __future__ import annotations
 
 import json
 import os
+import secrets
 import signal
 import socket
 import subprocess
@@ -111,6 +114,7 @@ class Launcher:
         endpoint = resolve_endpoint(graph.bus.endpoint)
         self.graph = graph.replace(bus=BusConfig(endpoint, graph.bus.router_config, graph.bus.client_config))
         self.record = Path(record).resolve() if record else None
+        self.recorder_zid = "ec" + secrets.token_hex(14)  # the router batches the link to this session
         if self.record is not None:
             self.graph = with_start_after(self.graph, RECORDER)
         self.sink = sink or (lambda line: print(line, file=sys.stderr, flush=True))
@@ -152,6 +156,8 @@ class Launcher:
         router_args = ["-m", "nodes.router", "--endpoint", self.endpoint]
         if self.graph.bus.router_config:
             router_args += ["--config", self.graph.bus.router_config]
+        if self.record is not None:
+            router_args += ["--batch-zid", self.recorder_zid]
         self._spawn("router", router_args)
         if not wait_port(self.endpoint, timeout):
             self.stop()
@@ -161,7 +167,7 @@ class Launcher:
             from locus_runtime.recorder import recorder_args  # noqa: PLC0415
 
             self.record.parent.mkdir(parents=True, exist_ok=True)
-            rec = self._spawn(RECORDER, recorder_args(self.record, self.endpoint, self.graph_path))
+            rec = self._spawn(RECORDER, recorder_args(self.record, self.endpoint, self.graph_path, zid=self.recorder_zid))
             deadline = time.monotonic() + timeout
             while not rec.ready.wait(0.05):
                 if rec.popen.poll() is not None or time.monotonic() > deadline:

@@ -71,13 +71,15 @@ class Recorder:
     def __init__(self, path: str | Path, endpoint: str | None = None, keys: Iterable[str] | None = None,
                  graph_file: str | Path | None = None, checkpoint: str | Path | None = None,
                  chunk_bytes: int = DEFAULT_CHUNK_BYTES, flush_s: float = DEFAULT_FLUSH_S,
-                 config_file: str | Path | None = None, log: Callable[[str], None] | None = None):
+                 config_file: str | Path | None = None, log: Callable[[str], None] | None = None,
+                 zid: str | None = None):
         self.path = Path(path)
         self.endpoint = endpoint or default_endpoint()
         self.keys = key_filters(keys)
         self.graph_file = graph_file
         self.checkpoint = checkpoint
         self.config_file = config_file
+        self.zid = zid  # Zenoh session id; the launcher names it so its router can batch this link
         self.log = log or (lambda line: print(line, file=sys.stderr, flush=True))
         self.sink = McapSink(self.path, messages.msgdef, chunk_bytes=chunk_bytes, flush_s=flush_s)
         self.stats = RecorderStats()
@@ -130,7 +132,10 @@ class Recorder:
         # from DROP publishers would then be dropped before they reach us.
         sys.setswitchinterval(0.0002)
         self._write_metadata()
-        self._session = zenoh.open(zenoh_config("client", self.endpoint, self.config_file))
+        conf = zenoh_config("client", self.endpoint, self.config_file)
+        if self.zid:
+            conf.insert_json5("id", json.dumps(self.zid))
+        self._session = zenoh.open(conf)
         for key in self.keys:
             self._subs.append(self._session.declare_subscriber(key, self._on_sample))
         if self.robot is not None:  # visible to `locus nodes` and to a launcher waiting for it
@@ -215,16 +220,19 @@ def checkpoint_metadata(path: str | Path) -> dict[str, str]:
 
 
 def recorder_args(path: str | Path, endpoint: str, graph_file: str | Path | None = None,
-                  keys: Iterable[str] | None = None) -> list[str]:
+                  keys: Iterable[str] | None = None, zid: str | None = None) -> list[str]:
     """Arguments after `python` that run `locus record` as its own process (`locus launch/sim --record`).
 
     With a graph the recorder declares the liveliness token `locus/<robot>/@node/recorder` once it
     is subscribed, so a launcher can wait for it (e.g. list it in sim_world's `start_after`) and
     lose nothing at the start; stop it with SIGTERM/SIGINT after the nodes to keep their last words.
+    `zid` fixes its Zenoh session id (the launcher's router batches the link to that id).
     """
     args = ["-m", "locus_runtime.commands.record", "record", "-o", str(path), "--endpoint", endpoint, "--quiet"]
     if graph_file is not None:
         args += ["--graph", str(graph_file)]
     for k in keys or ():
         args += ["--topics", k]
+    if zid:
+        args += ["--zid", zid]
     return args

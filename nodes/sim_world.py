@@ -59,7 +59,10 @@ class SimWorld(Node):
         self.min_clearance = math.inf
         self.collided = self.reached = False
         self.alive: set[str] = set()
-        self.pub = {k: self.publisher(k) for k in ("clock", "ground_truth", "wheel_state", "imu", "sim_status")}
+        # ground truth is the simulated lidar's input: with lockstep a lost scan-instant sample stalls the
+        # plant for lockstep_timeout_s, so it is never dropped (a slow subscriber slows the simulation)
+        self.pub = {k: self.publisher(k, block=k == "ground_truth")
+                    for k in ("clock", "ground_truth", "wheel_state", "imu", "sim_status")}
         self.subscribe("wheel_cmd", self.on_wheel_cmd)
         self.bus.watch_nodes(self.on_node)
 

@@ -54,7 +54,8 @@ def run(samples: int = 300, rate_hz: float = 10.0, checkpoint=None, warmup: int 
     graph = graph_from_dict({
         "robot": "bench", "profile": profile.name, "checkpoint": str(ckpt), "use_sim_time": False,
         "nodes": {
-            "certificate_evaluator": {"params": {}},
+            # lidar rate = control rate here: a stale re-evaluation would only be timing jitter
+            "certificate_evaluator": {"params": {"stale_grace_s": 0.05}},
             "supervisor": {"params": {"certificate_timeout_s": 1.0}},
             "motor_bridge": {"params": {"cmd_timeout_s": 1.0}},
             "fault_monitor": {"params": {"topics": {"scan": 1.0, "certificates": 1.0, "cmd_vel": 1.0}}},
@@ -69,8 +70,12 @@ def run(samples: int = 300, rate_hz: float = 10.0, checkpoint=None, warmup: int 
     sent: dict[float, int] = {}
     lock = threading.Lock()
 
+    flowing = threading.Event()  # a command derived from a scan has reached the motor bridge
+
     def on_wheel(raw):
         msg = raw.decode("locus_msgs/msg/WheelCommand")
+        if math.isfinite(msg.source_age_ms):
+            flowing.set()
         stamp = round(m.stamp_seconds(msg.source_stamp), 6)
         with lock:
             if stamp in sent and stamp not in held and math.isfinite(msg.source_age_ms):
@@ -78,18 +83,18 @@ def run(samples: int = 300, rate_hz: float = 10.0, checkpoint=None, warmup: int 
                 seen_at_bench[stamp] = (raw.recv_ns - sent[stamp]) / 1e6
 
     stage_cert, stage_cmd, compute = [], [], []  # scan → certificates / cmd_vel seen here, evaluator compute
-    n_certs = [0]
+    n_certs, n_scans = [0], [0]  # while counting
 
     def on_cert(raw):
         msg = raw.decode("locus_msgs/msg/CertificateState")
         with lock:
-            n_certs[0] += 1
-            if raw.origin_ns is not None and not msg.stale_scan:
+            n_certs[0] += bool(n_scans[0])
+            if raw.origin_ns is not None and not msg.stale_scan and n_scans[0]:
                 stage_cert.append((raw.recv_ns - raw.origin_ns) / 1e6)
                 compute.append(msg.compute_ms)
 
     def on_cmd(raw):
-        if raw.origin_ns is not None:
+        if raw.origin_ns is not None and n_scans[0]:
             with lock:
                 stage_cmd.append((raw.recv_ns - raw.origin_ns) / 1e6)
 
@@ -109,11 +114,18 @@ def run(samples: int = 300, rate_hz: float = 10.0, checkpoint=None, warmup: int 
                 time.sleep(0.1)
             pub_scan.wait_matched(5.0)
             pub_goal.wait_matched(5.0)
-            with lock:
-                n_certs[0] = 0
+            # count only once commands come through end to end (+ `warmup` scans): the first scans
+            # can find a subscriber's declaration still on its way, which is startup, not latency
             period = 1.0 / rate_hz
             next_t = time.monotonic()
-            for i in range(samples + warmup):
+            prime_deadline = next_t + 30
+            first_counted = None
+            i = 0
+            while first_counted is None or i < first_counted + samples:
+                if first_counted is None and flowing.is_set():
+                    first_counted = i + warmup
+                if first_counted is None and time.monotonic() > prime_deadline:
+                    raise RuntimeError("no command reached the motor bridge within 30 s:\n" + "\n".join(launcher.lines))
                 k = i % len(scen)
                 g = goals[k]
                 now = time.time()
@@ -124,9 +136,11 @@ def run(samples: int = 300, rate_hz: float = 10.0, checkpoint=None, warmup: int 
                 stamp = round(time.time(), 6)
                 origin = time.monotonic_ns()
                 with lock:
-                    if i >= warmup:
+                    if first_counted is not None and i >= first_counted:
                         sent[stamp] = origin
+                        n_scans[0] += 1
                 pub_scan.put(m.laser_scan(stamp, scans[k], profile.lidar), origin_ns=origin)
+                i += 1
                 next_t += period
                 time.sleep(max(0.0, next_t - time.monotonic()))
             time.sleep(0.5)
@@ -146,10 +160,10 @@ def run(samples: int = 300, rate_hz: float = 10.0, checkpoint=None, warmup: int 
         "lost": samples - int(lat.size),
         "rate_hz": rate_hz,
         "bench_observed_p50_ms": float(np.percentile(bench_seen, 50)) if lat.size else float("nan"),
-        "scan_to_certificates_p50_ms": _median(stage_cert[warmup:]),
-        "scan_to_cmd_vel_p50_ms": _median(stage_cmd[warmup:]),
-        "evaluator_compute_p50_ms": _median(compute[warmup:]),
-        "certificates_per_scan": round(n_certs[0] / (samples + warmup), 3),
+        "scan_to_certificates_p50_ms": _median(stage_cert),
+        "scan_to_cmd_vel_p50_ms": _median(stage_cmd),
+        "evaluator_compute_p50_ms": _median(compute),
+        "certificates_per_scan": round(n_certs[0] / max(1, n_scans[0]), 3),
         "loadavg": load,
         "recorder": record is not None,
         "checkpoint": ckpt_kind,

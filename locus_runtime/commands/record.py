@@ -37,12 +37,14 @@ def record(
     chunk_mb: float = typer.Option(1.0, help="chunk size before compression"),
     flush_s: float = typer.Option(1.0, help="close a chunk after this long: the most a SIGKILL can lose"),
     quiet: bool = typer.Option(False, help="no live counters"),
+    zid: Optional[str] = typer.Option(None, help="Zenoh session id (hex); `locus launch --record` sets it so "
+                                      "the router batches this link"),
 ):
     """Record the bus to a chunked, zstd-compressed, indexed MCAP file (ros2msg + cdr)."""
     from locus_runtime.recorder import Recorder
 
     rec = Recorder(output, endpoint, topics, graph_file=graph, checkpoint=checkpoint,
-                   chunk_bytes=int(chunk_mb * (1 << 20)), flush_s=flush_s)
+                   chunk_bytes=int(chunk_mb * (1 << 20)), flush_s=flush_s, zid=zid)
     _stop_on_signals(rec.stop_event)
     rec.start()
     typer.echo(f"recording {', '.join(rec.keys)} from {rec.endpoint} → {output}", err=True)
