@@ -42,6 +42,9 @@ class CertificateEvaluator(Node):
         import torch  # noqa: PLC0415
 
         torch.set_num_threads(self.params.threads)
+        # trained weights hold subnormal floats (e.g. the shipped paper checkpoint): x86 computes with
+        # them ~7× slower (5.5 vs 0.8 ms per scan here). Flushing them to zero gave bit-identical h, V.
+        torch.set_flush_denormal(True)
         path = Path(self.params.checkpoint or self.graph.checkpoint or default_checkpoint(self.profile.name))
         self.model, self.meta = load_checkpoint(path, self.profile)
         self.grid = self.profile.grid().astype(np.float64)
