@@ -39,6 +39,19 @@ def goal_features(goal: torch.Tensor) -> torch.Tensor:
     return torch.cat([rho, unit[..., 1:2], unit[..., 0:1]], -1)
 
 
+def start_at_prior(cbf_head: nn.Sequential, clf_net: nn.Sequential) -> None:
+    """Initialise the learned residuals at (almost) zero, so that untrained h = d_c − min‖o‖, V = ρ² + ½(1 − cos φ).
+
+    Those priors already satisfy the certificate conditions at most states; a randomly initialised
+    residual only adds noise that training must first remove. The CLF residual enters squared, so
+    its output layer starts small rather than zero (at zero it would get no gradient).
+    """
+    nn.init.zeros_(cbf_head[-1].weight)
+    nn.init.zeros_(cbf_head[-1].bias)
+    nn.init.normal_(clf_net[-1].weight, std=0.01)
+    nn.init.zeros_(clf_net[-1].bias)
+
+
 class Certificates(nn.Module):
     """oCBF + oCLF. `h` takes lidar points (…, R, 2); `V` takes the goal in the robot frame (…, 2)."""
 
@@ -48,6 +61,7 @@ class Certificates(nn.Module):
         self.encoder = mlp([2, hidden, hidden, hidden])
         self.cbf_head = mlp([hidden, hidden, hidden, 1])
         self.clf_net = mlp([3, hidden, hidden, 1])
+        start_at_prior(self.cbf_head, self.clf_net)
 
     def h(self, points: torch.Tensor) -> torch.Tensor:
         """h for scans (B, R, 2) → (B,)."""

@@ -107,8 +107,8 @@ class HybridController:
         explore = mode == EXPLORATORY
         if explore.any():
             logits = self.explore_logits(vals.take(explore), cbf_viol[explore], h0[explore])
-            if self.cfg.explore_sampling:
-                logits = logits + rng.gumbel(size=logits.shape)  # Gumbel-max = exact categorical sample
+            if self.cfg.explore_temperature > 0:  # Gumbel-max: an exact sample of softmax(logits / T)
+                logits = logits / self.cfg.explore_temperature + rng.gumbel(size=logits.shape)
             pick = logits.argmax(1)
             empty = ~np.isfinite(logits).any(1)
             if empty.any():

@@ -10,7 +10,6 @@ from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
-import torch
 
 from locus_runtime.certificates import default_checkpoint, load_checkpoint
 from locus_runtime.controller import HybridController, HybridState

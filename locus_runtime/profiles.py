@@ -81,7 +81,10 @@ class ControllerConfig:
     # 108°, so the paper's near-uniform sampling is a slow diffusion; penalising turns makes the walk
     # persistent (straight runs, turning where the CBF/band forbids straight): see README.
     explore_turn_penalty: float = 10.0
-    explore_sampling: bool = True  # sample the exploratory distribution (False: argmax, as the code)
+    # Exploratory inputs are sampled from Pr(u)^(1/T): T = 1 is the paper's distribution, T = 0 its
+    # argmax (the research code's deterministic choice); small T keeps the code's boundary-following
+    # behaviour while staying random, as the liveness argument (paper Lemma 2) needs.
+    explore_temperature: float = 1.0
     leak: float = 0.001  # [x]_+ = max(x, leak * x)
 
     def grid(self, v_min: float, v_max: float, omega_max: float) -> np.ndarray:
@@ -116,6 +119,8 @@ class RobotProfile:
     def __post_init__(self):
         if not self.v_max > self.v_min >= 0:
             raise ConfigError("v_max: must exceed v_min >= 0 (the unicycle drives forward)")
+        if self.controller.explore_temperature < 0:
+            raise ConfigError("controller.explore_temperature: must be >= 0 (0 = argmax)")
         if self.omega_max <= 0:
             raise ConfigError("omega_max: must be positive")
         ratio = self.control_dt / self.sim_dt

@@ -31,12 +31,12 @@ from typing import Callable, Literal
 import numpy as np
 import torch
 
+from locus_runtime.baselines.state_cbf import StateCBFPolicy
 from locus_runtime.certificates import Certificates, StateCertificates
-from locus_runtime.controller import HybridController, HybridState
-from locus_runtime.dynamics import arc_motion, compose, goal_in_body
+from locus_runtime.dynamics import compose, goal_in_body
 from locus_runtime.evaluation import run_episodes
 from locus_runtime.lidar import scan_points
-from locus_runtime.lookahead import CandidateValues, candidate_motions, certificate_values
+from locus_runtime.lookahead import candidate_motions, certificate_values
 from locus_runtime.policy import LocusPolicy, Observation
 from locus_runtime.profiles import RobotProfile
 from locus_runtime.world import Scenario, Worlds, paper_scenarios
@@ -288,39 +288,8 @@ class Learner:
     def policy(self):
         """The learned controller, for refresh rollouts."""
         if self.state_based:
-            return StateCertificatePolicy(self.profile, self.model)
+            return StateCBFPolicy(self.profile, model=self.model)
         return LocusPolicy(self.profile, model=self.model)
-
-
-class StateCertificatePolicy:
-    """The hybrid controller on state-based certificates (lookahead moves the state): the state-CBF baseline."""
-
-    name = "state_cbf"
-
-    def __init__(self, profile: RobotProfile, model: StateCertificates):
-        self.profile, self.model = profile, model
-        self.controller = HybridController(profile)
-        self.motions = candidate_motions(profile.grid(), profile.control_dt)
-        self.reset(1, 0)
-
-    def reset(self, n: int, seed: int) -> None:
-        self.state = HybridState.initial(n)
-        self.rng = np.random.default_rng(seed)
-
-    @property
-    def modes(self) -> np.ndarray:
-        return self.state.mode
-
-    def act(self, obs: Observation, idx: np.ndarray) -> np.ndarray:
-        motion = self.motions.expand(len(idx), *self.motions.shape)
-        with torch.inference_mode():
-            vals = state_values(self.model, torch.as_tensor(obs.pose, dtype=torch.float32),
-                                torch.as_tensor(obs.goal_world, dtype=torch.float32), motion)
-        h, V, hn, vn = (x.numpy().astype(np.float64) for x in vals)
-        cand = CandidateValues(h, V, hn, vn, np.linalg.norm(obs.goal, axis=1))
-        decision, sub = self.controller.select(cand, self.state.take(idx), self.rng)
-        self.state.put(idx, sub)
-        return decision.u
 
 
 # ---------------------------------------------------------------- training loop

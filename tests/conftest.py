@@ -26,3 +26,12 @@ def prior_checkpoint(tmp_path_factory, paper):
 @pytest.fixture
 def rng():
     return np.random.default_rng(0)
+
+
+def with_random_residuals(model, std: float = 0.1):
+    """Give the (prior-initialised, zero) output layers random weights, so tests exercise the networks."""
+    with torch.no_grad():
+        for head in (model.cbf_head, model.clf_net):
+            head[-1].weight.normal_(0.0, std)
+            head[-1].bias.normal_(0.0, std)
+    return model

@@ -2,9 +2,10 @@ import numpy as np
 import pytest
 import torch
 
+from conftest import with_random_residuals
 from locus_runtime.certificates import Certificates
 from locus_runtime.controller import EXPLORATORY, GOAL_SEEKING, HybridController, HybridState
-from locus_runtime.dynamics import arc_motion, goal_in_body, step
+from locus_runtime.dynamics import goal_in_body, step
 from locus_runtime.lidar import scan_points
 from locus_runtime.lookahead import (CandidateEvaluator, CandidateValues, candidate_motions, certificate_values,
                                      evaluate_candidates, inverse_transform)
@@ -47,7 +48,7 @@ def test_lookahead_predicts_the_simulated_step(paper):
 
 def test_compiled_evaluator_equals_eager(paper):
     torch.manual_seed(0)
-    model = Certificates(paper.collision_margin)
+    model = with_random_residuals(Certificates(paper.collision_margin))
     motions = candidate_motions(paper.grid(), paper.control_dt)
     rng = np.random.default_rng(0)
     pts, goal = rng.normal(size=(40, 32, 2)) * 3, rng.normal(size=(40, 2)) * 3
@@ -64,7 +65,7 @@ def test_compiled_evaluator_equals_eager(paper):
 
 def test_h_is_permutation_invariant():
     torch.manual_seed(0)
-    model = Certificates(0.2)
+    model = with_random_residuals(Certificates(0.2))
     pts = torch.randn(5, 32, 2)
     perm = pts[:, torch.randperm(32)]
     torch.testing.assert_close(model.h(pts), model.h(perm))
@@ -76,10 +77,10 @@ def random_values(rng, b, k, rho=3.0):
                            V_next=rng.uniform(0.3, 6, (b, k)), rho=np.full(b, rho))
 
 
-@pytest.mark.parametrize("sampling", [True, False])
-def test_never_violates_cbf_when_a_feasible_candidate_exists(paper, sampling):
+@pytest.mark.parametrize("temperature", [1.0, 0.1, 0.0])
+def test_never_violates_cbf_when_a_feasible_candidate_exists(paper, temperature):
     ctl = HybridController(paper)
-    ctl.cfg = type(ctl.cfg)(**{**ctl.cfg.__dict__, "explore_sampling": sampling})
+    ctl.cfg = type(ctl.cfg)(**{**ctl.cfg.__dict__, "explore_temperature": temperature})
     rng = np.random.default_rng(0)
     k = len(ctl.grid)
     for trial in range(50):
@@ -116,6 +117,7 @@ def test_mode_switching_records_h0_v0_and_returns(paper):
 
 def test_exploration_samples_inside_the_band(paper):
     ctl = HybridController(paper)
+    ctl.cfg = type(ctl.cfg)(**{**ctl.cfg.__dict__, "explore_temperature": 1.0})  # the paper's distribution
     k = len(ctl.grid)
     rng = np.random.default_rng(0)
     h_next = np.full((1, k), -0.45)
@@ -125,6 +127,8 @@ def test_exploration_samples_inside_the_band(paper):
     state = HybridState(np.array([EXPLORATORY]), np.array([-0.5]), np.array([2.0]))
     picks = {int(ctl.select(vals, state, rng)[0].index[0]) for _ in range(300)}
     assert picks.isdisjoint(range(10)) and len(picks) > 20  # truly random over the allowed set
+    ctl.cfg = type(ctl.cfg)(**{**ctl.cfg.__dict__, "explore_temperature": 0.0})  # the research code's argmax
+    assert len({int(ctl.select(vals, state, rng)[0].index[0]) for _ in range(20)}) == 1
 
 
 def test_stops_at_goal(paper):

@@ -100,7 +100,9 @@ def record_session(path, profile, checkpoint, steps=60, lidar_every=2, seed=0, w
 def other_checkpoint(tmp_path_factory, paper):
     torch.manual_seed(123)
     path = tmp_path_factory.mktemp("ckpt") / "other.pt"
-    save_checkpoint(path, Certificates(paper.collision_margin), metadata_for(paper, command="test other", seed=123))
+    model = Certificates(paper.collision_margin)
+    torch.nn.init.normal_(model.cbf_head[-1].weight, std=0.1)  # a learned residual unlike the prior's zero
+    save_checkpoint(path, model, metadata_for(paper, command="test other", seed=123))
     return path
 
 
@@ -124,7 +126,8 @@ def test_rerun_matches_recording(recording, paper, prior_checkpoint):
     assert report["steps"] == 60 and report["compared"] == 60
     assert report["diverged"] == 0, report["differences"][:3]
     assert report["notes"] == []  # every certificate tied to its scan by stamp or scan_seq
-    assert report["h_range"][0] < report["h_range"][1] < 0  # the robot stays clear: h < 0 throughout
+    # h = d_c − min‖o‖ here: the scans never show contact (min‖o‖ > 0) and h varies
+    assert report["h_range"][0] < report["h_range"][1] < paper.collision_margin
     assert report["max_abs_diff"]["h"] < 1e-5 and report["max_abs_diff"]["command"] < 1e-9
 
 
@@ -156,12 +159,21 @@ def test_scan_missing_from_recording(tmp_path, paper, prior_checkpoint):
     assert any("missing from the recording" in note for note in report["notes"])
 
 
-def test_wrong_sampling_seed_diverges(recording, paper, prior_checkpoint):
-    """Exploratory sampling is part of the re-run: another seed picks other commands."""
-    src = bags.open_source(recording)
-    model, _ = load_checkpoint(prior_checkpoint, paper)
-    report = rerun.check_session(rerun.load_session(src, paper), paper, model, seed=1)
-    assert report["mismatches"]["command"] > 0 and report["mismatches"]["h"] == 0
+def test_wrong_sampling_seed_diverges(tmp_path, paper, prior_checkpoint):
+    """Exploratory sampling is part of the re-run: another seed picks other commands.
+
+    The paper profile explores deterministically (argmax), so this uses its sampling variant (T = 1).
+    """
+    import dataclasses
+    sampling = dataclasses.replace(paper, controller=dataclasses.replace(paper.controller, explore_temperature=1.0))
+    path = tmp_path / "sampling.mcap"
+    assert record_session(path, sampling, prior_checkpoint) == {0, 1}
+    src = bags.open_source(path)
+    model, _ = load_checkpoint(prior_checkpoint, sampling)
+    same = rerun.check_session(rerun.load_session(src, sampling), sampling, model, seed=0)
+    other = rerun.check_session(rerun.load_session(src, sampling), sampling, model, seed=1)
+    assert same["diverged"] == 0
+    assert other["mismatches"]["command"] > 0 and other["mismatches"]["h"] == 0
 
 
 def test_sensor_only_recording_is_evaluated_not_compared(tmp_path, paper, prior_checkpoint):

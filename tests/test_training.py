@@ -7,12 +7,14 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
+from conftest import with_random_residuals
+from locus_runtime.baselines.state_cbf import StateCBFPolicy
 from locus_runtime.certificates import (Certificates, CheckpointMismatch, StateCertificates, default_checkpoint,
                                         load_checkpoint, metadata_for, save_checkpoint)
 from locus_runtime.controller import HybridController
 from locus_runtime.lookahead import CandidateValues, candidate_motions, certificate_values
 from locus_runtime.profiles import load_profile
-from locus_runtime.training import (GoToGoal, Learner, StateCertificatePolicy, TrainConfig, goal_cost,
+from locus_runtime.training import (GoToGoal, TrainConfig, goal_cost,
                                     observation_values, observe_states, train, training_scenario, uniform_poses)
 from locus_runtime.world import Worlds
 
@@ -28,7 +30,7 @@ def _samples(n=40, seed=0):
 
 def test_goal_cost_matches_the_controller():
     torch.manual_seed(0)
-    model = Certificates(PAPER.collision_margin)
+    model = with_random_residuals(Certificates(PAPER.collision_margin))
     _, data = _samples()
     motions = candidate_motions(PAPER.grid(), PAPER.control_dt)
     with torch.no_grad():
@@ -42,7 +44,7 @@ def test_goal_cost_matches_the_controller():
 
 def test_per_sample_candidates_match_the_full_grid_lookahead():
     torch.manual_seed(1)
-    model = Certificates(PAPER.collision_margin)
+    model = with_random_residuals(Certificates(PAPER.collision_margin))
     _, data = _samples(16)
     motions = candidate_motions(PAPER.grid(), PAPER.control_dt)
     cand = np.random.default_rng(0).integers(0, len(motions), (16, 5))
@@ -97,7 +99,7 @@ def test_state_cbf_trains_and_drives():
     assert isinstance(result.model, StateCertificates)
     from locus_runtime.evaluation import run_episodes
     from locus_runtime.world import paper_scenarios
-    ep = run_episodes(StateCertificatePolicy(PAPER, result.model), Worlds(paper_scenarios(3, 5, PAPER.world)),
+    ep = run_episodes(StateCBFPolicy(PAPER, model=result.model), Worlds(paper_scenarios(3, 5, PAPER.world)),
                       PAPER, episode_s=1.0)
     assert ep.n == 3 and np.isfinite(ep.trajectories).all()
 

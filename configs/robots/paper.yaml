@@ -39,6 +39,10 @@ controller:
   eps_h: 0.5
   goal_lambdas: [0.01, 1.0, 1000.0]
   clf_term: linear
-  explore_lambdas: [1000.0, 1000.0, -0.1]
-  explore_turn_penalty: 10.0
-  explore_sampling: true
+  # Exploration as the research code runs it: the argmax of the paper's distribution (T = 0), which
+  # follows the h_0 level set deterministically, with a stronger speed preference (λ3 = −1, paper
+  # −0.1). Measured with the prior certificates, 300 envs (seed 0): paper's sampling 85.7 % goal,
+  # argmax 96.7 %, argmax + λ3 = −1 99.3 % (seed 1: 100 %). See README "Differences from the paper".
+  explore_lambdas: [1000.0, 1000.0, -1.0]
+  explore_turn_penalty: 0.0
+  explore_temperature: 0.0

@@ -1,6 +1,7 @@
 """Baseline controllers for the comparative benchmark, behind the same `Policy` interface as LOCUS."""
 from __future__ import annotations
 
+from locus_runtime.config import ConfigError
 from locus_runtime.profiles import RobotProfile
 
 NAMES = ("mpc", "ppo", "state_cbf", "dwa")
@@ -24,4 +25,4 @@ def make(name: str, profile: RobotProfile, checkpoint=None):
         from locus_runtime.baselines.state_cbf import StateCBFPolicy  # noqa: PLC0415
 
         return StateCBFPolicy(profile, checkpoint)
-    raise ValueError(f"unknown controller {name!r} (have: locus, {', '.join(NAMES)})")
+    raise ConfigError(f"unknown controller {name!r} (have: locus, {', '.join(NAMES)})")
