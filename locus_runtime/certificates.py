@@ -150,12 +150,23 @@ def check_compatible(meta: dict, profile: RobotProfile, source: str = "checkpoin
             f"{profile.name!r}: " + "; ".join(bad))
 
 
+def without_subnormals(state_dict: dict) -> dict:
+    """Weights with subnormal floats set to zero: they change nothing measurable but make x86 matmuls
+    several times slower (weight decay leaves thousands of them; one measured 5.5 ms vs 0.8 ms a scan)."""
+    out = {}
+    for key, t in state_dict.items():
+        if t.is_floating_point():
+            t = torch.where(t.abs() < torch.finfo(t.dtype).tiny, torch.zeros_like(t), t)
+        out[key] = t
+    return out
+
+
 def save_checkpoint(path: str | Path, model: nn.Module, meta: dict) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     kind = "state_cbf" if isinstance(model, StateCertificates) else "locus"
     torch.save({"format": "locus-checkpoint-1", "kind": kind, "metadata": meta,
-                "state_dict": model.state_dict()}, path)
+                "state_dict": without_subnormals(model.state_dict())}, path)
 
 
 def load_checkpoint(path: str | Path, profile: RobotProfile | None = None) -> tuple[nn.Module, dict]:
@@ -171,7 +182,7 @@ def load_checkpoint(path: str | Path, profile: RobotProfile | None = None) -> tu
         check_compatible(meta, profile, source=str(path))
     cls = StateCertificates if blob["kind"] == "state_cbf" else Certificates
     model = cls(meta["collision_margin"])
-    model.load_state_dict(blob["state_dict"])
+    model.load_state_dict(without_subnormals(blob["state_dict"]))
     model.eval()
     return model, meta
 

@@ -36,7 +36,7 @@ from locus_runtime.certificates import Certificates, StateCertificates
 from locus_runtime.dynamics import compose, goal_in_body
 from locus_runtime.evaluation import run_episodes
 from locus_runtime.lidar import scan_points
-from locus_runtime.lookahead import candidate_motions, certificate_values
+from locus_runtime.lookahead import CandidateEvaluator, candidate_motions
 from locus_runtime.policy import LocusPolicy, Observation
 from locus_runtime.profiles import RobotProfile
 from locus_runtime.world import Scenario, Worlds, paper_scenarios
@@ -248,6 +248,7 @@ class Learner:
         self.state_based = isinstance(model, StateCertificates)
         grid = torch.as_tensor(profile.grid(), dtype=torch.float32)
         self.motions = candidate_motions(profile.grid(), profile.control_dt)
+        self.evaluate = CandidateEvaluator(model, self.motions)
         self.u_norm = grid.norm(dim=1)
         self.goal_world = torch.as_tensor(scenario.goal, dtype=torch.float32)
 
@@ -265,15 +266,15 @@ class Learner:
 
     def full_grid_costs(self, data: StateSamples, chunk: int = 32) -> tuple[torch.Tensor, ...]:
         """h, V, h', V' and goal cost (N, K) over the whole candidate grid, without gradients."""
+        if not self.state_based:  # the controller's compiled evaluator (re-traced as the weights change)
+            cv = self.evaluate(data.points, data.goals)
+            vals = tuple(torch.as_tensor(x, dtype=torch.float32) for x in (cv.h, cv.V, cv.h_next, cv.V_next))
+            return (*vals, goal_cost(self.profile, *vals, self.u_norm))
         out = []
         with torch.inference_mode():
             for i in range(0, len(data), chunk):
                 part = data.take(slice(i, i + chunk))
-                if self.state_based:
-                    vals = self.values(part, self.all_candidates(len(part)))
-                else:
-                    vals = certificate_values(self.model, torch.as_tensor(part.points),
-                                              torch.as_tensor(part.goals, dtype=torch.float32), self.motions)
+                vals = self.values(part, self.all_candidates(len(part)))
                 out.append((*vals, goal_cost(self.profile, *vals, self.u_norm)))
         return tuple(torch.cat(x) for x in zip(*out))
 
