@@ -76,6 +76,10 @@ class CandidateEvaluator:
     """
 
     def __init__(self, model, motions: torch.Tensor):
+        # Trained weights produce subnormal activations, which x86 computes several times slower
+        # (measured 1.65 vs 0.85 ms a decision); flushing them to zero changes nothing measurable.
+        # Process-wide, and set wherever the controller runs, so every caller gets the same numbers.
+        torch.set_flush_denormal(True)
         self.model = model
         self.motions = motions
         self._fn = None
