@@ -31,16 +31,21 @@ class HybridState:
     mode: np.ndarray  # (N,) int: GOAL_SEEKING or EXPLORATORY
     h0: np.ndarray  # (N,) h when exploration began
     V0: np.ndarray  # (N,) V when exploration began
+    turn: np.ndarray | None = None  # (N,) ±1: turning direction preferred in this exploration
+
+    def __post_init__(self):
+        if self.turn is None:
+            self.turn = np.ones(len(self.mode))
 
     @classmethod
     def initial(cls, n: int) -> "HybridState":
-        return cls(np.zeros(n, dtype=np.int64), np.zeros(n), np.zeros(n))
+        return cls(np.zeros(n, dtype=np.int64), np.zeros(n), np.zeros(n), np.ones(n))
 
     def take(self, idx) -> "HybridState":
-        return HybridState(self.mode[idx].copy(), self.h0[idx].copy(), self.V0[idx].copy())
+        return HybridState(self.mode[idx].copy(), self.h0[idx].copy(), self.V0[idx].copy(), self.turn[idx].copy())
 
     def put(self, idx, sub: "HybridState") -> None:
-        self.mode[idx], self.h0[idx], self.V0[idx] = sub.mode, sub.h0, sub.V0
+        self.mode[idx], self.h0[idx], self.V0[idx], self.turn[idx] = sub.mode, sub.h0, sub.V0, sub.turn
 
 
 @dataclass
@@ -75,19 +80,23 @@ class HybridController:
         clf_term = clf_viol if self.cfg.clf_term == "linear" else leaky_relu(clf_viol, self.cfg.leak)
         return l1 * norm_u + l2 * clf_term + l3 * leaky_relu(cbf_viol, self.cfg.leak)
 
-    def explore_logits(self, vals: CandidateValues, cbf_viol: np.ndarray, h0: np.ndarray) -> np.ndarray:
-        """Unnormalised log-probabilities; −inf where the paper's distribution is zero."""
+    def explore_logits(self, vals: CandidateValues, cbf_viol: np.ndarray, h0: np.ndarray,
+                       turn: np.ndarray | None = None) -> np.ndarray:
+        """Unnormalised log-probabilities; −inf where the paper's distribution is zero (and at "stop")."""
         l1, l2, l3 = self.cfg.explore_lambdas
         band = np.abs(vals.h_next - h0[:, None]) - self.cfg.eps_h
-        turn = (self.grid[None, :, 1] / self.profile.omega_max) ** 2
+        w = self.grid[None, :, 1] / self.profile.omega_max
         energy = (l1 * leaky_relu(cbf_viol, self.cfg.leak) + l2 * leaky_relu(band, self.cfg.leak)
-                  + l3 * self.grid[None, :, 0] ** 2 + self.cfg.explore_turn_penalty * turn)
-        return np.where((cbf_viol <= 0) & (band < 0), -energy, -np.inf)
+                  + l3 * self.grid[None, :, 0] ** 2 + self.cfg.explore_turn_penalty * w**2)
+        if turn is not None:
+            energy = energy - self.cfg.explore_turn_bias * turn[:, None] * w
+        moving = (self.grid != 0).any(1)[None, :]  # standing still explores nothing: a deadlock
+        return np.where((cbf_viol <= 0) & (band < 0) & moving, -energy, -np.inf)
 
     def select(self, vals: CandidateValues, state: HybridState, rng: np.random.Generator) -> tuple[Decision, HybridState]:
         b = len(vals.h)
         rows = np.arange(b)
-        mode, h0, V0 = state.mode.copy(), state.h0.copy(), state.V0.copy()
+        mode, h0, V0, turn = state.mode.copy(), state.h0.copy(), state.V0.copy(), state.turn.copy()
         cbf_viol = self.cbf_violation(vals)
         cbf_ok_all = cbf_viol <= 0
         feasible = cbf_ok_all.any(1)
@@ -103,10 +112,11 @@ class HybridController:
         clf_fails = vals.V_next[rows, choice] - self.cfg.alpha_v * vals.V > 0
         enter = (mode == GOAL_SEEKING) & clf_fails
         mode[enter], h0[enter], V0[enter] = EXPLORATORY, vals.h[enter], vals.V[enter]
+        turn[enter] = rng.choice([-1.0, 1.0], int(enter.sum()))
 
         explore = mode == EXPLORATORY
         if explore.any():
-            logits = self.explore_logits(vals.take(explore), cbf_viol[explore], h0[explore])
+            logits = self.explore_logits(vals.take(explore), cbf_viol[explore], h0[explore], turn[explore])
             if self.cfg.explore_temperature > 0:  # Gumbel-max: an exact sample of softmax(logits / T)
                 logits = logits / self.cfg.explore_temperature + rng.gumbel(size=logits.shape)
             pick = logits.argmax(1)
@@ -127,4 +137,4 @@ class HybridController:
         decision = Decision(u=u, index=index, mode=mode.copy(), cbf_feasible=feasible,
                             cbf_ok=cbf_ok_all[rows, choice] | at_goal, switched=mode != state.mode,
                             at_goal=at_goal)
-        return decision, HybridState(mode, h0, V0)
+        return decision, HybridState(mode, h0, V0, turn)

@@ -81,6 +81,9 @@ class ControllerConfig:
     # 108°, so the paper's near-uniform sampling is a slow diffusion; penalising turns makes the walk
     # persistent (straight runs, turning where the CBF/band forbids straight): see README.
     explore_turn_penalty: float = 10.0
+    # κ: in exploration prefer turning one way (±1 drawn on entry) by −κ·turn·ω/ω_max. With the argmax
+    # (T = 0) near-tied in-place turns otherwise flip left/right forever in a corner: a deadlock.
+    explore_turn_bias: float = 0.0
     # Exploratory inputs are sampled from Pr(u)^(1/T): T = 1 is the paper's distribution, T = 0 its
     # argmax (the research code's deterministic choice); small T keeps the code's boundary-following
     # behaviour while staying random, as the liveness argument (paper Lemma 2) needs.

@@ -147,3 +147,17 @@ def test_grid_respects_profile_limits():
         assert g[:, 0].min() >= prof.v_min and g[:, 0].max() <= prof.v_max + 1e-6
         assert np.abs(g[:, 1]).max() <= prof.omega_max + 1e-5
         assert ((g == 0).all(1)).any()  # "stop" is a candidate
+
+
+def test_exploration_never_stops_and_keeps_turning_one_way_in_a_corner(paper):
+    """Facing a corner only in-place turns keep the CBF condition: the argmax must not stop or flip-flop."""
+    ctl = HybridController(paper)  # paper profile: argmax exploration with a turning direction
+    k = len(ctl.grid)
+    rng = np.random.default_rng(0)
+    turning = ctl.grid[:, 0] == 0
+    h_next = np.where(turning, -0.5, 0.0)[None] + np.linspace(0, 1e-3, k)[None]  # near-tied turns
+    vals = CandidateValues(h=np.array([-0.5]), V=np.array([2.0]), h_next=h_next, V_next=np.full((1, k), 3.0),
+                           rho=np.array([2.0]))
+    state = HybridState(np.array([EXPLORATORY]), np.array([-0.5]), np.array([2.0]), np.array([-1.0]))
+    picks = [ctl.select(vals, state, rng)[0].u[0] for _ in range(5)]
+    assert all(u[0] == 0 and u[1] < 0 for u in picks)  # turning in place, always the same way

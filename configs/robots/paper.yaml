@@ -42,7 +42,10 @@ controller:
   # Exploration as the research code runs it: the argmax of the paper's distribution (T = 0), which
   # follows the h_0 level set deterministically, with a stronger speed preference (λ3 = −1, paper
   # −0.1). Measured with the prior certificates, 300 envs (seed 0): paper's sampling 85.7 % goal,
-  # argmax 96.7 %, argmax + λ3 = −1 99.3 % (seed 1: 100 %). See README "Differences from the paper".
+  # argmax 96.7 %, argmax + λ3 = −1 99.3 % (seed 1: 100 %). "Stop" is never an exploratory choice and a
+  # turning direction drawn on entry (κ = 0.1) breaks the argmax's left/right flip-flop in corners.
+  # See README "Differences from the paper".
   explore_lambdas: [1000.0, 1000.0, -1.0]
   explore_turn_penalty: 0.0
+  explore_turn_bias: 0.1
   explore_temperature: 0.0

@@ -44,4 +44,5 @@ controller:
   clf_term: linear
   explore_lambdas: [1000.0, 1000.0, -0.1]
   explore_turn_penalty: 10.0
+  explore_turn_bias: 0.0
   explore_temperature: 1.0
