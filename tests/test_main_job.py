@@ -1,0 +1,24 @@
+"""The README's main job with what ships: the default graph, the shipped checkpoint, every shipped scenario."""
+import pytest
+
+from locus_runtime.evaluation import run_episodes
+from locus_runtime.node import load_graph
+from locus_runtime.policy import LocusPolicy
+from locus_runtime.sim_session import run_sim
+from locus_runtime.world import SCENARIO_DIR, Worlds, load_scenario
+
+SCENARIOS = sorted(p.stem for p in SCENARIO_DIR.glob("*.yaml"))
+
+
+@pytest.mark.parametrize("name", SCENARIOS)
+def test_shipped_checkpoint_reaches_every_shipped_scenario(paper, name):
+    ep = run_episodes(LocusPolicy(paper), Worlds([load_scenario(name)]), paper, seed=0, episode_s=20.0)
+    assert ep.reached[0] and not ep.collided[0], ep.summary()
+
+
+@pytest.mark.timeout(150)
+def test_locus_sim_default_graph_reaches_the_goal(tmp_path, paper):
+    graph = load_graph("configs/sim.yaml").replace(speed=2.0)  # as `locus sim`, only faster
+    outcome = run_sim(graph, timeout_s=paper.episode_s, run_dir=tmp_path, sink=lambda line: None)
+    assert outcome.reached and not outcome.collided, outcome.summary()
+    assert all(code == 0 for code in outcome.exit_codes.values()), outcome.exit_codes
