@@ -8,7 +8,6 @@ commands zero and reports mode FAILSAFE.
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
