@@ -82,11 +82,12 @@ class CandidateEvaluator:
         torch.set_flush_denormal(True)
         self.model = model
         self.motions = motions
+        self._params = list(model.parameters())  # walking the module tree each call costs ~40 µs
         self._fn = None
         self._version = None
 
     def _weights_version(self) -> tuple:
-        return tuple(p._version for p in self.model.parameters())
+        return tuple(p._version for p in self._params)
 
     def __call__(self, points: np.ndarray, goal: np.ndarray) -> CandidateValues:
         p = torch.as_tensor(np.asarray(points), dtype=torch.float32)
