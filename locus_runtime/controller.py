@@ -130,7 +130,7 @@ class HybridController:
                 pick = np.where(empty, score.argmax(1), pick)
             choice[explore] = pick
 
-        at_goal = vals.rho < self.profile.goal_tolerance
+        at_goal = vals.rho < self.cfg.stop_fraction * self.profile.goal_tolerance
         u = self.grid[choice].copy()
         u[at_goal] = 0.0
         index = np.where(at_goal, -1, choice)

@@ -89,6 +89,10 @@ class ControllerConfig:
     # behaviour while staying random, as the liveness argument (paper Lemma 2) needs.
     explore_temperature: float = 1.0
     leak: float = 0.001  # [x]_+ = max(x, leak * x)
+    # The controller stops once ρ < stop_fraction · goal_tolerance. ρ comes from odometry, which can be
+    # centimetres off the ground truth that judges arrival: stopping right at the tolerance could
+    # leave the robot just outside it for good.
+    stop_fraction: float = 0.5
 
     def grid(self, v_min: float, v_max: float, omega_max: float) -> np.ndarray:
         """Candidate inputs (K, 2): n_v speeds x (n_omega + zero) turn rates, de-duplicated."""

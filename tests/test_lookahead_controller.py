@@ -136,6 +136,9 @@ def test_stops_at_goal(paper):
     vals = random_values(np.random.default_rng(0), 3, len(ctl.grid), rho=0.1)
     dec, _ = ctl.select(vals, HybridState.initial(3), np.random.default_rng(0))
     assert (dec.u == 0).all() and dec.at_goal.all() and (dec.index == -1).all()
+    # inside the goal tolerance but outside the stop radius: keep driving in (odometry may be off)
+    near = random_values(np.random.default_rng(0), 3, len(ctl.grid), rho=0.9 * paper.goal_tolerance)
+    assert not ctl.select(near, HybridState.initial(3), np.random.default_rng(0))[0].at_goal.any()
 
 
 def test_grid_respects_profile_limits():

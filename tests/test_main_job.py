@@ -20,5 +20,5 @@ def test_shipped_checkpoint_reaches_every_shipped_scenario(paper, name):
 def test_locus_sim_default_graph_reaches_the_goal(tmp_path, paper):
     graph = load_graph("configs/sim.yaml").replace(speed=2.0)  # as `locus sim`, only faster
     outcome = run_sim(graph, timeout_s=paper.episode_s, run_dir=tmp_path, sink=lambda line: None)
-    assert outcome.reached and not outcome.collided, outcome.summary()
+    assert outcome.reached and not outcome.collided, (outcome.summary(), outcome.trajectory[-3:])
     assert all(code == 0 for code in outcome.exit_codes.values()), outcome.exit_codes
