@@ -1,3 +1,8 @@
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -35,3 +40,20 @@ def with_random_residuals(model, std: float = 0.1):
             head[-1].weight.normal_(0.0, std)
             head[-1].bias.normal_(0.0, std)
     return model
+
+
+@pytest.fixture(scope="module")
+def router():
+    """A Zenoh router process on a free loopback port (the one the bench tool serves); its endpoint."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    endpoint = f"tcp/127.0.0.1:{port}"
+    tool = Path(__file__).resolve().parent.parent / "tools" / "bench_record.py"
+    proc = subprocess.Popen([sys.executable, str(tool), "--serve-router", endpoint], stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().strip() == "ready"
+        yield endpoint
+    finally:
+        proc.terminate()
+        proc.wait(timeout=10)

@@ -22,27 +22,6 @@ ROOT = Path(__file__).resolve().parent.parent
 RECORD = [sys.executable, "-m", "locus_runtime.commands.record"]
 
 
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-@pytest.fixture(scope="module")
-def router():
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
-    proc = subprocess.Popen([sys.executable, str(ROOT / "tools" / "bench_record.py"), "--serve-router", endpoint],
-                            stdout=subprocess.PIPE, text=True)
-    try:
-        assert proc.stdout.readline().strip() == "ready"
-        yield endpoint
-    finally:
-        proc.terminate()
-        proc.wait(timeout=10)
-
-
 def _start_recorder(path, endpoint, *extra):
     return subprocess.Popen(RECORD + ["record", "-o", str(path), "--endpoint", endpoint, "--quiet", *extra],
                             stderr=subprocess.PIPE, text=True)

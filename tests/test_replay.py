@@ -1,9 +1,6 @@
 """`locus replay`: original inter-message timing (scaled by rate), topic / time filters, robot rename, loop."""
-import subprocess
-import sys
 import threading
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -14,30 +11,8 @@ from locus_runtime.mcap_io import McapSink
 from locus_runtime.profiles import load_profile
 from locus_runtime.replay import replay
 
-ROOT = Path(__file__).resolve().parent.parent
 SCAN_MS = [0, 100, 150, 400, 410, 700, 1000]  # deliberately uneven
 ODOM_MS = [50, 300, 650, 900]
-
-
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-@pytest.fixture(scope="module")
-def router():
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
-    proc = subprocess.Popen([sys.executable, str(ROOT / "tools" / "bench_record.py"), "--serve-router", endpoint],
-                            stdout=subprocess.PIPE, text=True)
-    try:
-        assert proc.stdout.readline().strip() == "ready"
-        yield endpoint
-    finally:
-        proc.terminate()
-        proc.wait(timeout=10)
 
 
 @pytest.fixture(scope="module")
