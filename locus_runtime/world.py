@@ -162,6 +162,8 @@ class Worlds:
                 if c.motion is not None:
                     self._moving.append((e, "circle", np.array([j]), c))
         self._base_segments = self.segments.copy()
+        # segment → polygon membership, for the crossing-number test (fixed: obstacles only translate)
+        self._seg_onehot = (self.seg_poly[:, :, None] == np.arange(self.n_polys)).astype(np.int32)
         self._base_circles = self.circles.copy()
         self.starts = np.array([sc.start for sc in self.scenarios], dtype=np.float64).reshape(n, 3)
         self.goals = np.array([sc.goal for sc in self.scenarios], dtype=np.float64).reshape(n, 2)
@@ -196,8 +198,8 @@ class Worlds:
         with np.errstate(divide="ignore", invalid="ignore"):
             x_cross = a[..., 0] + (p[..., 1] - a[..., 1]) * (b[..., 0] - a[..., 0]) / (b[..., 1] - a[..., 1])
         crossing = straddle & (p[..., 0] < x_cross) & (polys[:, None, :] >= 0)
-        onehot = polys[:, :, None] == np.arange(self.n_polys)  # E, S, P
-        counts = np.einsum("ems,esp->emp", crossing.astype(np.int32), onehot.astype(np.int32))
+        onehot = self._seg_onehot if env is None else self._seg_onehot[env]  # E, S, P
+        counts = np.einsum("ems,esp->emp", crossing.astype(np.int32), onehot)
         in_poly = (counts % 2 == 1).any(-1)
         d_circ = np.linalg.norm(points[:, :, None, :] - circ[:, None, :, :2], axis=-1)
         in_circ = ((d_circ < circ[:, None, :, 2]) & (circ[:, None, :, 2] > 0)).any(-1)

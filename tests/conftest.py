@@ -1,6 +1,7 @@
 import socket
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -57,3 +58,11 @@ def router():
     finally:
         proc.terminate()
         proc.wait(timeout=10)
+
+
+def wait_until_alive(bus, launcher, graph, timeout_s: float = 60.0) -> None:
+    """Block until every node of `graph` holds its liveliness token; fail with the logs if one dies."""
+    deadline = time.monotonic() + timeout_s
+    while set(bus.alive_nodes(0.5)) < set(graph.nodes):
+        assert time.monotonic() < deadline and not launcher.dead(), "\n".join(launcher.lines)
+        time.sleep(0.2)

@@ -1,5 +1,4 @@
 """Graph validation, node robustness (malformed input), and clean shutdown of real node processes."""
-import json
 import os
 import re
 import signal
@@ -7,11 +6,13 @@ import time
 
 import pytest
 
+from conftest import wait_until_alive
 from locus_runtime import messages as m
 from locus_runtime.bus import Bus
 from locus_runtime.config import ConfigError
 from locus_runtime.launcher import Launcher
 from locus_runtime.node import graph_from_dict, load_graph, validate_graph
+from locus_runtime.sim_session import shutdown_records
 
 
 def sim_graph(checkpoint, **changes):
@@ -43,19 +44,6 @@ def test_shipped_graphs_load():
         assert graph.profile == name and "motor_bridge" in graph.nodes and "lidar" in graph.nodes
 
 
-def shutdown_records(launcher):
-    out = {}
-    for proc in launcher.procs:
-        for line in proc.tail:
-            try:
-                rec = json.loads(line)
-            except ValueError:
-                continue
-            if rec.get("event") == "shutdown":
-                out[proc.name] = rec
-    return out
-
-
 def alive(pid: int) -> bool:
     try:
         os.kill(pid, 0)
@@ -81,10 +69,7 @@ def test_malformed_input_is_counted_and_ignored_and_sigterm_closes_sessions(prio
     launcher.start()
     try:
         with Bus(graph.robot, launcher.endpoint) as bus:
-            deadline = time.monotonic() + 60
-            while set(bus.alive_nodes(0.5)) < set(graph.nodes):
-                assert time.monotonic() < deadline and not launcher.dead(), "\n".join(launcher.lines)
-                time.sleep(0.2)
+            wait_until_alive(bus, launcher, graph)
             time.sleep(0.5)
             pubs = {topic: bus.publisher(topic, block=True) for topic in INPUTS}
             for topic, pub in pubs.items():

@@ -6,6 +6,7 @@ import time
 import numpy as np
 import pytest
 
+from conftest import wait_until_alive
 from locus_runtime import messages as m
 from locus_runtime.bus import Bus
 from locus_runtime.launcher import Launcher
@@ -72,10 +73,7 @@ def test_distributed_decisions_equal_in_process(prior_checkpoint, tmp_path, pape
     launcher.start()
     try:
         with Bus(graph.robot, launcher.endpoint) as bus:
-            deadline = time.monotonic() + 60
-            while set(bus.alive_nodes(0.5)) < set(graph.nodes):
-                assert time.monotonic() < deadline and not launcher.dead(), "\n".join(launcher.lines)
-                time.sleep(0.2)
+            wait_until_alive(bus, launcher, graph)
             bus.subscribe("mode", on_mode)
             pub_scan, pub_goal = bus.publisher("scan", block=True), bus.publisher("goal_relative", block=True)
             assert pub_scan.wait_matched(5) and pub_goal.wait_matched(5)
