@@ -23,9 +23,8 @@ from pathlib import Path
 from typing import Any, Callable
 
 from locus_runtime import messages
-from locus_runtime.config import CONFIG_DIR
+from locus_runtime.config import find_config
 
-ZENOH_CONFIG_DIR = CONFIG_DIR / "zenoh"
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 ENDPOINT_ENV = "LOCUS_ZENOH_ENDPOINT"
 NODE_PREFIX = "@node"
@@ -68,7 +67,7 @@ def zenoh_config(mode: str, endpoint: str, config_file: str | Path | None = None
     `overrides` maps config paths (e.g. `qos/network`) to values."""
     import zenoh  # noqa: PLC0415
 
-    path = Path(config_file) if config_file else ZENOH_CONFIG_DIR / f"{mode}.json5"
+    path = Path(config_file) if config_file else find_config(f"zenoh/{mode}.json5")
     conf = zenoh.Config.from_file(str(path))
     conf.insert_json5("listen/endpoints" if mode == "router" else "connect/endpoints", json.dumps([endpoint]))
     for key, value in (overrides or {}).items():

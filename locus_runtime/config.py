@@ -2,10 +2,16 @@
 
 Every config in the project (robot profiles, scenarios, launch graphs) goes through `from_dict`, so a
 bad file fails at load with the dotted path of the offending key (`lidar.n_rays: expected int`).
+
+Config files are found on one search path (`config_dirs`): the user's directories first
+(`LOCUS_CONFIG_PATH`, os.pathsep-separated, then `~/.config/locus` if it exists), then the configs
+shipped with the package. A user file with the same relative name (`robots/paper.yaml`) overrides
+the shipped one.
 """
 from __future__ import annotations
 
 import dataclasses
+import os
 import types
 import typing
 from pathlib import Path
@@ -13,11 +19,39 @@ from typing import Any
 
 import yaml
 
-CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
+# Installed next to the packages (the checkout's configs/, or site-packages/configs/ from a wheel).
+# Found from this file's location, never by importing `configs`: that namespace package would merge
+# with any `configs/` folder on sys.path (a user's working directory, say).
+SHIPPED_CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
+CONFIG_PATH_ENV = "LOCUS_CONFIG_PATH"
+USER_CONFIG_DIR = Path("~/.config/locus")
 
 
 class ConfigError(ValueError):
     """A config value is missing, unknown or of the wrong type; the message names the key."""
+
+
+def config_dirs() -> list[Path]:
+    """The config search path, first match wins: LOCUS_CONFIG_PATH dirs, ~/.config/locus, shipped."""
+    dirs = [Path(d).expanduser().resolve() for d in os.environ.get(CONFIG_PATH_ENV, "").split(os.pathsep) if d]
+    user = USER_CONFIG_DIR.expanduser()
+    if user.is_dir():
+        dirs.append(user.resolve())
+    dirs.append(SHIPPED_CONFIG_DIR)
+    return list(dict.fromkeys(dirs))
+
+
+def find_config(relative: str | Path) -> Path:
+    """Absolute path of `relative` (e.g. `robots/paper.yaml`) in the first config dir that has it."""
+    for d in config_dirs():
+        if (d / relative).is_file():
+            return d / relative
+    raise ConfigError(f"{relative}: no such file in the config path ({', '.join(map(str, config_dirs()))})")
+
+
+def config_names(subdir: str, suffix: str = ".yaml") -> list[str]:
+    """Names (file stems) of the `subdir/*suffix` configs across the whole search path."""
+    return sorted({p.stem for d in config_dirs() for p in (d / subdir).glob(f"*{suffix}") if p.is_file()})
 
 
 def load_yaml(path: str | Path) -> dict:

@@ -17,11 +17,28 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from locus_runtime.lookahead import CandidateValues
 from locus_runtime.profiles import RobotProfile
 
 GOAL_SEEKING, EXPLORATORY = 0, 1
 MODE_NAMES = {GOAL_SEEKING: "goal_seeking", EXPLORATORY: "exploratory"}
+
+
+@dataclass
+class CandidateValues:
+    """Certificate values at the current observation and after each candidate input (numpy).
+
+    Defined here, not in the torch lookahead that computes them, so the supervisor (which only
+    receives them over the bus) runs without torch.
+    """
+
+    h: np.ndarray  # (B,)
+    V: np.ndarray  # (B,)
+    h_next: np.ndarray  # (B, K)
+    V_next: np.ndarray  # (B, K)
+    rho: np.ndarray  # (B,) range to goal
+
+    def take(self, idx) -> "CandidateValues":
+        return CandidateValues(self.h[idx], self.V[idx], self.h_next[idx], self.V_next[idx], self.rho[idx])
 
 
 @dataclass

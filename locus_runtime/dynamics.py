@@ -4,18 +4,29 @@ Holding (v, ω) for dt moves the robot along an arc; `arc_motion` gives that mot
 displacement (dx, dy, dθ) in the robot's own frame. The simulator composes it at 100 Hz, the
 lookahead composes it once over the 0.1 s control period — the same function, so the lookahead is
 exact for a static world up to the lidar's angular resolution.
+
+Torch-free at import: the robot-side nodes (simulator, odometry, motor bridge) use this module on a
+Raspberry Pi where only the certificate evaluator loads torch. A torch tensor can only exist once
+its caller imported torch, so `arc_motion` takes the library from `sys.modules`.
 """
 from __future__ import annotations
 
+import sys
+
 import numpy as np
-import torch
 
 _SMALL = 1e-6
 
 
+def _array_lib(u):
+    """numpy, or torch for a torch tensor (found without importing torch)."""
+    torch = sys.modules.get("torch")
+    return torch if torch is not None and isinstance(u, torch.Tensor) else np
+
+
 def arc_motion(u, dt: float):
     """(…, 2) inputs → (…, 3) body-frame displacement after holding them for dt (numpy or torch)."""
-    lib = torch if isinstance(u, torch.Tensor) else np
+    lib = _array_lib(u)
     v, w = u[..., 0], u[..., 1]
     dth = w * dt
     small = lib.abs(dth) < _SMALL
@@ -33,6 +44,26 @@ def compose(pose: np.ndarray, motion: np.ndarray) -> np.ndarray:
     y = pose[..., 1] + s * motion[..., 0] + c * motion[..., 1]
     th = np.angle(np.exp(1j * (pose[..., 2] + motion[..., 2])))
     return np.stack([x, y, th], -1)
+
+
+def relative_motion(pose_a: np.ndarray, pose_b: np.ndarray) -> np.ndarray:
+    """Body-frame displacement (…, 3) from world pose A to world pose B: compose(A, d) = B."""
+    c, s = np.cos(pose_a[..., 2]), np.sin(pose_a[..., 2])
+    dx, dy = pose_b[..., 0] - pose_a[..., 0], pose_b[..., 1] - pose_a[..., 1]
+    dth = np.angle(np.exp(1j * (pose_b[..., 2] - pose_a[..., 2])))
+    return np.stack([c * dx + s * dy, -s * dx + c * dy, dth], -1)
+
+
+def reexpress_points(points: np.ndarray, pose_a: np.ndarray, pose_b: np.ndarray) -> np.ndarray:
+    """Points (…, R, 2) seen in the base frame at world pose A (…, 3) → the base frame at pose B.
+
+    o' = T⁻¹ o with T = `relative_motion(A, B)`: the transform the lookahead applies for a predicted
+    motion (`lookahead.inverse_transform`), here for one that happened (a re-used, stale scan).
+    """
+    d = relative_motion(np.asarray(pose_a, dtype=np.float64), np.asarray(pose_b, dtype=np.float64))[..., None, :]
+    c, s = np.cos(d[..., 2]), np.sin(d[..., 2])
+    px, py = points[..., 0] - d[..., 0], points[..., 1] - d[..., 1]
+    return np.stack([c * px + s * py, -s * px + c * py], -1)
 
 
 def step(pose: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:

@@ -3,6 +3,12 @@
 Control at 1/control_dt with zero-order hold, plant integrated at 1/sim_dt; collision (clearance of
 the base centre ≤ robot_radius) and goal arrival are checked at every plant step. Robots that
 reached the goal or collided drop out of the batch.
+
+A lidar slower than control (`scan_hz`, the LDS-01's 5 Hz) is simulated as on the robot: scans are
+cast at their own instants, and a control step without a new scan re-uses the last one, expressed
+in the current base frame with the true motion since it was taken (`dynamics.reexpress_points`,
+the function the runtime's certificate evaluator applies with odometry) — or, with
+`compensate=False`, as it was seen, to measure what the compensation is worth.
 """
 from __future__ import annotations
 
@@ -11,7 +17,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from locus_runtime.dynamics import goal_in_body, step
+from locus_runtime.dynamics import goal_in_body, reexpress_points, step
 from locus_runtime.lidar import scan_points
 from locus_runtime.policy import Observation, Policy
 from locus_runtime.profiles import RobotProfile
@@ -43,6 +49,8 @@ class Episodes:
             "mean_time_to_goal_s": float(t.mean()) if t.size else None,
             "collisions": int(self.collided.sum()),
             "timeouts": int((~self.reached & ~self.collided).sum()),
+            "min_clearance_m": float(self.min_clearance.min()),
+            "mean_min_clearance_m": float(self.min_clearance.mean()),
         }
 
 
@@ -53,13 +61,29 @@ def observe(worlds: Worlds, poses: np.ndarray, idx: np.ndarray, profile: RobotPr
                        goal=goal_in_body(poses, goals), pose=poses, goal_world=goals)
 
 
+def scan_period_steps(scan_hz: float, sim_dt: float) -> int:
+    """Plant steps between lidar scans (the simulated lidar node counts the same way)."""
+    if not scan_hz > 0:
+        raise ValueError(f"scan_hz: must be positive, got {scan_hz}")
+    return max(1, int(round(1.0 / (scan_hz * sim_dt))))
+
+
 def run_episodes(policy: Policy, worlds: Worlds, profile: RobotProfile, seed: int = 0,
                  robot_radius: float | None = None, episode_s: float | None = None,
-                 sensor_rng: np.random.Generator | None = None, progress=None) -> Episodes:
-    """Run one episode per world, all batched. `progress(step, n_steps)` is called each control step."""
+                 sensor_rng: np.random.Generator | None = None, progress=None,
+                 scan_hz: float | None = None, compensate: bool = True) -> Episodes:
+    """Run one episode per world, all batched. `progress(step, n_steps)` is called each control step.
+
+    `scan_hz` None: a fresh scan every control step (the paper's benchmark). Otherwise scans are cast
+    every `scan_period_steps` plant steps and a control step re-uses the latest one, re-expressed at
+    the current pose unless `compensate` is False. A rate that puts a scan at every control instant
+    (the paper profile's 10 Hz) gives exactly the fresh-every-step episodes.
+    """
     n = len(worlds)
     radius = profile.robot_radius if robot_radius is None else robot_radius
     n_steps = int(round((episode_s or profile.episode_s) / profile.control_dt))
+    sub = profile.substeps
+    every = sub if scan_hz is None else scan_period_steps(scan_hz, profile.sim_dt)
     policy.reset(n, seed)
     poses = worlds.starts.copy()
     active = np.ones(n, dtype=bool)
@@ -71,6 +95,8 @@ def run_episodes(policy: Policy, worlds: Worlds, profile: RobotProfile, seed: in
     modes = np.full((n_steps, n), -1, dtype=np.int8)
     min_clear = worlds.clearance(poses[:, None, :2])[:, 0]
     step_s = []
+    scan = np.zeros((n, profile.lidar.n_rays, 2))  # latest scan of each robot, in its base frame then
+    scan_pose = poses.copy()  # where each robot was when it took that scan
 
     def check(t: float) -> None:
         idx = np.flatnonzero(active)
@@ -83,6 +109,11 @@ def run_episodes(policy: Policy, worlds: Worlds, profile: RobotProfile, seed: in
         t_goal[idx[home]] = t
         active[idx[hit | home]] = False
 
+    def take_scan() -> None:
+        idx = np.flatnonzero(active)
+        scan[idx] = scan_points(worlds, poses[idx], profile.lidar, sensor_rng, env=idx)
+        scan_pose[idx] = poses[idx]
+
     check(0.0)
     for k in range(n_steps):
         if progress is not None:
@@ -94,13 +125,22 @@ def run_episodes(policy: Policy, worlds: Worlds, profile: RobotProfile, seed: in
         t = k * profile.control_dt
         if worlds.has_motion:
             worlds.set_time(t)
-        obs = observe(worlds, poses[idx], idx, profile, sensor_rng)
+        fresh = (k * sub) % every == 0
+        if fresh:
+            take_scan()
+        points = scan[idx]
+        if not fresh and compensate:
+            points = reexpress_points(points, scan_pose[idx], poses[idx])
+        goals = worlds.goals[idx]
+        obs = Observation(points=points, goal=goal_in_body(poses[idx], goals), pose=poses[idx], goal_world=goals)
         start = time.perf_counter()
         u = profile.clip(policy.act(obs, idx))
         step_s.append(time.perf_counter() - start)
         if hasattr(policy, "modes"):
             modes[k, idx] = policy.modes[idx]
-        for j in range(profile.substeps):
+        # a scan instant inside this control period is cast there, unless one falls on the next control instant
+        last_scan = ((k + 1) * sub - 1) // every * every if ((k + 1) * sub) % every else None
+        for j in range(sub):
             moving = np.flatnonzero(active)
             keep = np.isin(idx, moving)
             poses[idx[keep]] = step(poses[idx[keep]], u[keep], profile.sim_dt)
@@ -108,6 +148,8 @@ def run_episodes(policy: Policy, worlds: Worlds, profile: RobotProfile, seed: in
             if worlds.has_motion:
                 worlds.set_time(tj)
             check(tj)
+            if k * sub + j + 1 == last_scan:
+                take_scan()
         traj[k + 1] = poses
     return Episodes(reached, collided, t_goal, min_clear, traj, modes, step_s)
 

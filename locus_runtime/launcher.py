@@ -3,9 +3,11 @@
 Nodes are started with subprocess (fork + exec: nothing of the launcher's state, Zenoh included, is
 inherited — REFERENCE §4 pitfall 2) in their own process group, after the router accepts
 connections. Each child asks the kernel to SIGTERM it if the launcher dies (`node.die_with_parent`),
-so even a SIGKILLed launcher leaves no orphans. `stop()` sends SIGTERM (nodes close their Zenoh
-sessions), waits, then SIGKILLs stragglers — the nodes first, then the recorder (so it keeps
-their last messages), the router last.
+so even a SIGKILLed launcher leaves no orphans. A graph split across `hosts` (robot + laptop) runs
+one launcher per host: `host=` starts only that host's nodes, and the router only on the host that
+runs it; the others connect to it (`endpoint=`, or `hosts.<name>.connect`). `stop()` sends SIGTERM
+(nodes close their Zenoh sessions), waits, then SIGKILLs stragglers — the nodes first, then the
+recorder (so it keeps their last messages), the router last.
 
 With `record=FILE` the launcher also runs `locus record` as its own process (`recorder.recorder_args`)
 between the router and the nodes: it waits for the recorder's `ready` line before starting them, and
@@ -16,10 +18,12 @@ batches while the recorder lags, so none are dropped, and the control links stay
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import secrets
 import signal
+import site
 import socket
 import subprocess
 import sys
@@ -31,10 +35,19 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
-from locus_runtime.node import PARENT_ENV, BusConfig, GraphConfig, NodeSpec, graph_to_yaml, validate_graph
+from locus_runtime.config import ConfigError
+from locus_runtime.node import (PARENT_ENV, BusConfig, GraphConfig, absolute_paths, check_endpoint, graph_to_yaml,
+                                validate_graph)
 
+# The folder holding the locus_runtime and nodes packages: the checkout, or site-packages when installed.
 REPO_ROOT = Path(__file__).resolve().parent.parent
 RECORDER = "recorder"
+
+
+def _installed() -> bool:
+    """The packages live in a site-packages dir (a wheel install), so every child imports them anyway."""
+    sites = [*site.getsitepackages(), site.getusersitepackages()]
+    return REPO_ROOT in {Path(p).resolve() for p in sites}
 
 
 def free_port(host: str = "127.0.0.1") -> int:
@@ -109,16 +122,30 @@ class Launcher:
     """Start / watch / stop one graph. `sink(line)` receives every prefixed log line."""
 
     def __init__(self, graph: GraphConfig, sink: Callable[[str], None] | None = None, run_dir: str | Path | None = None,
-                 python: str = sys.executable, record: str | Path | None = None):
-        validate_graph(graph)
-        endpoint = resolve_endpoint(graph.bus.endpoint)
-        self.graph = graph.replace(bus=BusConfig(endpoint, graph.bus.router_config, graph.bus.client_config))
+                 python: str = sys.executable, record: str | Path | None = None, host: str | None = None,
+                 endpoint: str | None = None):
+        """`host`: run only that host's nodes, and the router only if that host runs it (None: the whole
+        graph here). `endpoint`: where a host without the router reaches it (default hosts.<host>.connect)."""
+        graph.check_host(host)
+        validate_graph(graph, host)
+        graph = absolute_paths(graph)  # the nodes run in the user's cwd too, but read the one resolved file
+        self.host = host
+        self.runs_router = graph.runs_router(host)
+        if endpoint is not None and self.runs_router:
+            raise ConfigError("--endpoint: this host runs the router (it listens on bus.endpoint); --endpoint is "
+                              "for the hosts that connect to it")
+        if record and not self.runs_router:
+            raise ConfigError(f"--record: record on the host that runs the router ({graph.router_host}): the "
+                              "router batches the recorder's link so no sample is dropped")
+        listen = resolve_endpoint(graph.bus.endpoint) if self.runs_router else graph.bus.endpoint
+        self.graph = graph.replace(bus=BusConfig(listen, graph.bus.router_config, graph.bus.client_config))
+        self.connect = check_endpoint(endpoint, "--endpoint") if endpoint else self.graph.endpoint_for(host)
         self.record = Path(record).resolve() if record else None
         self.recorder_zid = "ec" + secrets.token_hex(14)  # the router batches the link to this session
         if self.record is not None:
             self.graph = with_start_after(self.graph, RECORDER)
         self.sink = sink or (lambda line: print(line, file=sys.stderr, flush=True))
-        self.run_dir = Path(run_dir) if run_dir else Path(tempfile.mkdtemp(prefix="locus-run-"))
+        self.run_dir = Path(run_dir).resolve() if run_dir else Path(tempfile.mkdtemp(prefix="locus-run-"))
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self.graph_path = self.run_dir / "graph.yaml"
         self.python = python
@@ -127,13 +154,15 @@ class Launcher:
 
     @property
     def endpoint(self) -> str:
-        return self.graph.bus.endpoint
+        """Where this host's processes reach the router (loopback on the router's host)."""
+        return self.connect
 
     def _spawn(self, name: str, args: list[str]) -> Proc:
         env = dict(os.environ, **{PARENT_ENV: str(os.getpid()), "PYTHONUNBUFFERED": "1"})
-        env["PYTHONPATH"] = os.pathsep.join([str(REPO_ROOT)] + [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p])
+        if not _installed():  # a checkout run without install; site-packages on PYTHONPATH would shadow the stdlib
+            env["PYTHONPATH"] = os.pathsep.join([str(REPO_ROOT), *filter(None, env.get("PYTHONPATH", "").split(os.pathsep))])
         popen = subprocess.Popen([self.python, *args], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env,
-                                 cwd=str(REPO_ROOT), start_new_session=True, text=True, bufsize=1)
+                                 start_new_session=True, text=True, bufsize=1)  # the user's cwd, like the launcher
         proc = Proc(name, popen)
         proc.reader = threading.Thread(target=self._pump, args=(proc,), daemon=True)
         proc.reader.start()
@@ -151,18 +180,25 @@ class Launcher:
             self.sink(formatted)
 
     def start(self, timeout: float = 20.0) -> None:
-        """Router first (wait until it accepts), the recorder if any (wait until ready), then every node."""
+        """Router first (wait until it accepts), the recorder if any (wait until ready), then every node.
+
+        On a host without the router (`hosts`): wait until the remote router accepts, then this host's nodes."""
         self.graph_path.write_text(graph_to_yaml(self.graph))
-        router_args = ["-m", "nodes.router", "--endpoint", self.endpoint]
-        if self.graph.bus.router_config:
-            router_args += ["--config", self.graph.bus.router_config]
-        if self.record is not None:
-            router_args += ["--batch-zid", self.recorder_zid]
-        self._spawn("router", router_args)
-        if not wait_port(self.endpoint, timeout):
-            self.stop()
-            raise RuntimeError(f"the Zenoh router did not listen on {self.endpoint} within {timeout} s:\n"
-                               + "\n".join(self.procs[0].tail))
+        if not self.runs_router:  # connect-only: another host (the robot) runs the router
+            if not wait_port(self.endpoint, timeout):
+                raise RuntimeError(f"no router answers at {self.endpoint} within {timeout} s: start the "
+                                   f"{self.graph.router_host} host first, and check the address")
+        else:
+            router_args = ["-m", "nodes.router", "--endpoint", self.graph.bus.endpoint]
+            if self.graph.bus.router_config:
+                router_args += ["--config", self.graph.bus.router_config]
+            if self.record is not None:
+                router_args += ["--batch-zid", self.recorder_zid]
+            self._spawn("router", router_args)
+            if not wait_port(self.endpoint, timeout):
+                self.stop()
+                raise RuntimeError(f"the Zenoh router did not listen on {self.graph.bus.endpoint} within {timeout} s:\n"
+                                   + "\n".join(self.procs[0].tail))
         if self.record is not None:
             from locus_runtime.recorder import recorder_args  # noqa: PLC0415
 
@@ -173,8 +209,9 @@ class Launcher:
                 if rec.popen.poll() is not None or time.monotonic() > deadline:
                     self.stop()
                     raise RuntimeError(f"the recorder did not start within {timeout} s:\n" + "\n".join(rec.tail))
-        for name in self.graph.nodes:
-            self._spawn(name, ["-m", self.graph.module_of(name), "--config", str(self.graph_path), "--name", name])
+        for name in self.graph.nodes_on(self.host):
+            self._spawn(name, ["-m", self.graph.module_of(name), "--config", str(self.graph_path), "--name", name,
+                               "--endpoint", self.endpoint])
 
     def dead(self) -> list[Proc]:
         """Processes that exited (each reported once through the sink)."""
@@ -236,6 +273,6 @@ def with_start_after(graph: GraphConfig, name: str) -> GraphConfig:
     for node, spec in graph.nodes.items():
         after = spec.params.get("start_after")
         if isinstance(after, list) and name not in after:
-            spec = NodeSpec(spec.module, spec.required, {**spec.params, "start_after": [*after, name]})
+            spec = dataclasses.replace(spec, params={**spec.params, "start_after": [*after, name]})
         nodes[node] = spec
     return graph.replace(nodes=nodes)

@@ -23,15 +23,18 @@ def lidar_origin(poses: np.ndarray, mount) -> np.ndarray:
 
 
 def cast_ranges(worlds: Worlds, poses: np.ndarray, cfg: LidarConfig, rng: np.random.Generator | None = None,
-                env: np.ndarray | None = None) -> np.ndarray:
+                env: np.ndarray | None = None, angles: np.ndarray | None = None) -> np.ndarray:
     """Ranges (N, R) for robots at `poses` (N, 3) in worlds[env]; `inf` where a ray sees nothing.
+
+    The rays are the config's (`cfg.angles()`), or the bearings `angles` (R,) in the lidar frame:
+    a fake sensor casts the few beams of one packet at the instant it sends them.
 
     A lidar inside an obstacle reads 0 on every ray. Noise, spurious short returns and dropouts are
     drawn from `rng` when the config enables them; readings below `range_min` are lost (`inf`), as
     on a real LDS.
     """
     origin = lidar_origin(poses, cfg.mount)
-    bearings = origin[:, 2:3] + cfg.angles()[None, :]  # N, R
+    bearings = origin[:, 2:3] + (cfg.angles() if angles is None else np.asarray(angles, dtype=np.float64))[None, :]
     d = np.stack([np.cos(bearings), np.sin(bearings)], -1)  # N, R, 2
     segs, polys, circ = worlds._arrays(env)
     p = origin[:, None, None, :2]  # N, 1, 1, 2

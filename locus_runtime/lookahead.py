@@ -7,11 +7,11 @@ over robots (B) and candidates (K) and differentiable, so training backpropagate
 from __future__ import annotations
 
 import warnings
-from dataclasses import dataclass
 
 import numpy as np
 import torch
 
+from locus_runtime.controller import CandidateValues
 from locus_runtime.dynamics import arc_motion
 
 
@@ -41,20 +41,6 @@ def certificate_values(model, points: torch.Tensor, goal: torch.Tensor, motions:
 
 
 CHUNK = 32  # robots per encoder call: keeps the (chunk·R·K·48) activations in cache
-
-
-@dataclass
-class CandidateValues:
-    """Certificate values at the current observation and after each candidate input (numpy)."""
-
-    h: np.ndarray  # (B,)
-    V: np.ndarray  # (B,)
-    h_next: np.ndarray  # (B, K)
-    V_next: np.ndarray  # (B, K)
-    rho: np.ndarray  # (B,) range to goal
-
-    def take(self, idx) -> "CandidateValues":
-        return CandidateValues(self.h[idx], self.V[idx], self.h_next[idx], self.V_next[idx], self.rho[idx])
 
 
 class _Values(torch.nn.Module):

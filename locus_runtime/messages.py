@@ -284,6 +284,29 @@ def imu(t: float, yaw: float, yaw_rate: float, frame_id: str = "imu_link"):
         linear_acceleration=_vec3(), linear_acceleration_covariance=cov.copy())
 
 
+def imu_reading(t: float, orientation_wxyz, angular_velocity, linear_acceleration, frame_id: str = "imu_link"):
+    """sensor_msgs/Imu from a full IMU reading (quaternion w, x, y, z; rad/s; m/s²), e.g. the OpenCR's."""
+    w, x, y, z = (float(c) for c in orientation_wxyz)
+    cov = np.zeros(9, dtype=np.float64)
+    return msg_class("sensor_msgs/msg/Imu")(
+        header=header(t, frame_id), orientation=msg_class("geometry_msgs/msg/Quaternion")(x=x, y=y, z=z, w=w),
+        orientation_covariance=cov, angular_velocity=_vec3(*angular_velocity), angular_velocity_covariance=cov.copy(),
+        linear_acceleration=_vec3(*linear_acceleration), linear_acceleration_covariance=cov.copy())
+
+
+def battery_state(t: float, voltage: float, percentage: float, present: bool, design_capacity: float = math.nan,
+                  frame_id: str = ""):
+    """sensor_msgs/BatteryState with what a voltage monitor knows; percentage is a fraction 0..1, unknowns NaN."""
+    cls = msg_class("sensor_msgs/msg/BatteryState")
+    nan = math.nan
+    return cls(header=header(t, frame_id), voltage=float(voltage), temperature=nan, current=nan, charge=nan,
+               capacity=nan, design_capacity=float(design_capacity), percentage=float(percentage),
+               power_supply_status=cls.POWER_SUPPLY_STATUS_UNKNOWN, power_supply_health=cls.POWER_SUPPLY_HEALTH_UNKNOWN,
+               power_supply_technology=cls.POWER_SUPPLY_TECHNOLOGY_UNKNOWN, present=bool(present),
+               cell_voltage=np.zeros(0, dtype=np.float32), cell_temperature=np.zeros(0, dtype=np.float32),
+               location="", serial_number="")
+
+
 def clock(t: float):
     return msg_class("rosgraph_msgs/msg/Clock")(clock=time_msg(t))
 

@@ -27,18 +27,50 @@ from typing import Any, Callable
 
 from locus_runtime import messages
 from locus_runtime.bus import TOPICS, Bus, RawSample
-from locus_runtime.config import CONFIG_DIR, ConfigError, from_dict, load_yaml, to_dict
+from locus_runtime.config import ConfigError, find_config, from_dict, load_yaml, to_dict
+
+
+def check_endpoint(endpoint: str, key: str) -> str:
+    """`tcp/<host>:<port>` or a ConfigError naming `key`."""
+    host, _, port = endpoint[4:].rpartition(":")
+    if not endpoint.startswith("tcp/") or not host or not port.isdigit():
+        raise ConfigError(f"{key}: expected tcp/<host>:<port>, got {endpoint!r}")
+    return endpoint
+
+
+def local_endpoint(listen: str) -> str:
+    """Where a process on the router's own machine connects: a wildcard listen address → loopback."""
+    host, port = listen[4:].rsplit(":", 1)
+    host = {"0.0.0.0": "127.0.0.1", "[::]": "[::1]"}.get(host, host)
+    return f"tcp/{host}:{port}"
 
 
 @dataclass(frozen=True)
 class BusConfig:
-    endpoint: str = "tcp/127.0.0.1:0"  # port 0: the launcher picks a free port
+    endpoint: str = "tcp/127.0.0.1:0"  # where the router listens; port 0: the launcher picks a free port
     router_config: str | None = None  # JSON5 file; default configs/zenoh/router.json5
     client_config: str | None = None  # default configs/zenoh/client.json5
 
     def __post_init__(self):
-        if not self.endpoint.startswith("tcp/") or ":" not in self.endpoint[4:]:
-            raise ConfigError(f"endpoint: expected tcp/<host>:<port>, got {self.endpoint!r}")
+        check_endpoint(self.endpoint, "endpoint")
+
+
+@dataclass(frozen=True)
+class HostSpec:
+    """One machine of a graph split across hosts (`hosts.<name>`), e.g. the robot and a laptop."""
+
+    router: bool = False  # this host runs the graph's router, listening on bus.endpoint
+    connect: str | None = None  # another host's way to the router: tcp/ROBOT_IP:7447 (or `--endpoint`)
+
+    def __post_init__(self):
+        if self.connect is None:
+            return
+        check_endpoint(self.connect, "connect")
+        if self.router:
+            raise ConfigError("connect: the router's own host connects to bus.endpoint (via loopback when it "
+                              "listens on 0.0.0.0); remove this key")
+        if self.connect.endswith(":0"):
+            raise ConfigError(f"connect: port 0 names no router; give the router's port, got {self.connect!r}")
 
 
 @dataclass(frozen=True)
@@ -46,6 +78,7 @@ class NodeSpec:
     module: str = ""  # default nodes.<name>
     required: bool = True  # the fault monitor raises a fault (and e-stop) when it vanishes
     params: dict[str, Any] = field(default_factory=dict)
+    host: str = ""  # which of the graph's `hosts` runs it ('' when the graph has no hosts)
 
 
 @dataclass(frozen=True)
@@ -59,8 +92,9 @@ class GraphConfig:
     bus: BusConfig = field(default_factory=BusConfig)
     use_sim_time: bool = False
     speed: float = 1.0  # simulator pace relative to real time
-    scenario: str | None = None  # simulated world (configs/scenarios/<name>.yaml or a path)
+    scenario: str | None = None  # simulated world (scenarios/<name>.yaml on the config path, or a path)
     checkpoint: str | None = None  # default: the profile's shipped checkpoint
+    hosts: dict[str, HostSpec] = field(default_factory=dict)  # empty: the whole graph on one machine
 
     def __post_init__(self):
         if not self.robot.replace("_", "").replace("-", "").isalnum():
@@ -69,20 +103,80 @@ class GraphConfig:
             raise ConfigError("speed: must be positive")
         if not self.nodes:
             raise ConfigError("nodes: a graph needs at least one node")
+        self._check_hosts()
+
+    def _check_hosts(self) -> None:
+        routers = [h for h, spec in self.hosts.items() if spec.router]
+        if self.hosts and len(routers) != 1:
+            raise ConfigError(f"hosts: exactly one host runs the router (router: true), got "
+                              f"{', '.join(routers) or 'none'}")
+        known = ", ".join(sorted(self.hosts))
+        for name, spec in self.nodes.items():
+            if self.hosts and not spec.host:
+                raise ConfigError(f"nodes.{name}.host: required, the graph declares hosts ({known})")
+            if spec.host and spec.host not in self.hosts:
+                raise ConfigError(f"nodes.{name}.host: unknown host {spec.host!r} "
+                                  + (f"(hosts: {known})" if self.hosts else "(the graph declares no hosts)"))
 
     def module_of(self, name: str) -> str:
         return self.nodes[name].module or f"nodes.{name}"
+
+    @property
+    def router_host(self) -> str | None:
+        return next((h for h, spec in self.hosts.items() if spec.router), None)
+
+    def check_host(self, host: str | None) -> None:
+        """A `--host` value names one of the graph's hosts (None: the whole graph on this machine)."""
+        if host is None or host in self.hosts:
+            return
+        if not self.hosts:
+            raise ConfigError(f"--host {host}: the graph declares no hosts; launch it without --host")
+        raise ConfigError(f"--host {host}: unknown host (hosts: {', '.join(sorted(self.hosts))})")
+
+    def nodes_on(self, host: str | None) -> list[str]:
+        """The nodes `host` runs (None: every node)."""
+        return [n for n, spec in self.nodes.items() if host is None or spec.host == host]
+
+    def runs_router(self, host: str | None) -> bool:
+        return host is None or self.hosts[host].router
+
+    def endpoint_for(self, host: str | None) -> str:
+        """The router endpoint the nodes on `host` connect to (None: the whole graph on one machine)."""
+        if self.runs_router(host):
+            return local_endpoint(self.bus.endpoint)
+        if self.hosts[host].connect is None:
+            raise ConfigError(f"hosts.{host}.connect: not set; give the router's address, e.g. "
+                              f"--endpoint tcp/ROBOT_IP:{self.bus.endpoint.rsplit(':', 1)[1]}")
+        return self.hosts[host].connect
 
     def replace(self, **changes) -> "GraphConfig":
         return dataclasses.replace(self, **changes)
 
 
 def load_graph(path: str | Path) -> GraphConfig:
-    """Load and validate a graph YAML (a bare name is looked up in configs/)."""
+    """Load and validate a graph YAML (a bare name, `sim`, is looked up on the config path)."""
     path = Path(path)
     if not path.suffix:
-        path = CONFIG_DIR / f"{path}.yaml"
+        path = find_config(f"{path}.yaml")
     return graph_from_dict(load_yaml(path), str(path))
+
+
+def absolute_paths(graph: GraphConfig) -> GraphConfig:
+    """`graph` with its relative file paths (scenario file, checkpoint, Zenoh configs) made absolute.
+
+    A user writes them relative to where they run `locus`; the node processes get the resolved graph,
+    so they read the same files whatever their working directory. Bare names (`scenario: sim_demo`)
+    stay names: they resolve on the config path, which the nodes share through the environment.
+    """
+    def resolve(path: str | None) -> str | None:
+        return None if path is None else str(Path(path).expanduser().resolve())
+
+    scenario = graph.scenario
+    if scenario is not None and Path(scenario).suffix:
+        scenario = resolve(scenario)
+    bus = dataclasses.replace(graph.bus, router_config=resolve(graph.bus.router_config),
+                              client_config=resolve(graph.bus.client_config))
+    return graph.replace(scenario=scenario, checkpoint=resolve(graph.checkpoint), bus=bus)
 
 
 def graph_from_dict(data: dict, source: str = "graph") -> GraphConfig:
@@ -117,9 +211,12 @@ def node_params(graph: GraphConfig, name: str, cls: type["Node"] | None = None):
     return from_dict(cls.Params, graph.nodes[name].params, f"nodes.{name}.params")
 
 
-def validate_graph(graph: GraphConfig) -> None:
-    """Check every node's module and parameters before anything is started."""
-    for name in graph.nodes:
+def validate_graph(graph: GraphConfig, host: str | None = None) -> None:
+    """Check the module and parameters of every node (of `host`'s nodes) before anything is started.
+
+    Per host, because importing a node's module imports its dependencies: the robot of a split
+    graph must not need the laptop's torch just to check the evaluator's parameters."""
+    for name in graph.nodes_on(host):
         node_params(graph, name)
 
 
@@ -236,7 +333,8 @@ class Node:
         self.counters = Counters()
         self.publishers: dict = {}  # topic → Publisher, for the `sent` counts in the shutdown log
         self.lock = threading.RLock()  # held by every handler and tick: nodes are single-threaded in effect
-        self.bus = Bus(graph.robot, endpoint or graph.bus.endpoint, config_file=graph.bus.client_config)
+        endpoint = endpoint or graph.endpoint_for(graph.nodes[name].host or None)
+        self.bus = Bus(graph.robot, endpoint, config_file=graph.bus.client_config)
         self.clock = Clock(self.bus, graph.use_sim_time)
 
     # ---- logging ----
@@ -278,6 +376,29 @@ class Node:
                 self.log("handler_error", level="error", topic=topic, reason=f"{type(exc).__name__}: {exc}"[:300])
 
         self.bus.subscribe(topic, on_raw)
+
+    def wait_for_nodes(self, names, timeout_s: float, key: str = "start_after") -> bool:
+        """Block until every node in `names` holds its liveliness token; False if stopped first.
+
+        A simulator starts its clock only once the graph is up, so an episode does not begin while
+        the evaluator is still loading torch. Never seeing them is a ConfigError naming `key`."""
+        want, alive, cond = set(names), set(), threading.Condition()
+
+        def on_node(name: str, up: bool) -> None:
+            with cond:
+                (alive.add if up else alive.discard)(name)
+                cond.notify_all()
+
+        self.bus.watch_nodes(on_node)
+        deadline = time.monotonic() + timeout_s
+        with cond:
+            while not want <= alive:
+                if self.stop_event.is_set():
+                    return False
+                if time.monotonic() > deadline:
+                    raise ConfigError(f"nodes.{self.name}.params.{key}: never saw {sorted(want - alive)}")
+                cond.wait(0.02)
+        return True
 
     # ---- lifecycle ----
 

@@ -3,7 +3,8 @@
 Each update turns the tick deltas into wheel speeds, wheel speeds into (v, ω) with
 `dynamics.body_twist`, replaces ω by the IMU's yaw rate when one is given (wheel slip corrupts
 heading first), and composes the exact constant-input arc (`dynamics.step`) — the same kinematics
-the simulator and the lookahead use.
+the simulator and the lookahead use. Tick deltas are taken modulo 2^32, so the OpenCR's int32
+present_position wrapping at ±2^31 costs nothing (and an already unwrapped count works as well).
 """
 from __future__ import annotations
 
@@ -12,6 +13,7 @@ import math
 import numpy as np
 
 from locus_runtime.dynamics import body_twist, step
+from locus_runtime.opencr import tick_delta
 
 
 def wrap(angle: float) -> float:
@@ -37,7 +39,8 @@ class WheelOdometry:
         dt = t - t0
         if dt <= 0:
             return self.pose
-        wheels = np.array([(left_ticks - l0), (right_ticks - r0)], dtype=np.float64) * self.rad_per_tick / dt
+        wheels = np.array([tick_delta(l0, left_ticks), tick_delta(r0, right_ticks)], dtype=np.float64) \
+            * self.rad_per_tick / dt
         twist = body_twist(wheels, self.wheel_radius, self.separation)
         if imu_yaw is not None and yaw0 is not None:
             twist[1] = wrap(imu_yaw - yaw0) / dt

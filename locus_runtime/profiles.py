@@ -1,7 +1,8 @@
 """Robot profiles: kinematic limits, lidar, safety margins, world scale and controller constants.
 
 A profile is the single source of numbers that the simulator, the controller, training and the
-hardware bridge share. Profiles live in `configs/robots/<name>.yaml` and are validated at load.
+hardware bridge share. Profiles live in `robots/<name>.yaml` on the config path (the shipped
+`configs/robots/`, overridable by a user's config dir) and are validated at load.
 """
 from __future__ import annotations
 
@@ -12,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from locus_runtime.config import CONFIG_DIR, ConfigError, from_dict, load_yaml
+from locus_runtime.config import ConfigError, config_names, find_config, from_dict, load_yaml
 
 
 @dataclass(frozen=True)
@@ -151,20 +152,19 @@ class RobotProfile:
         return u
 
 
-PROFILE_DIR = CONFIG_DIR / "robots"
-
-
 def available_profiles() -> list[str]:
-    return sorted(p.stem for p in PROFILE_DIR.glob("*.yaml"))
+    """Profile names on the whole config path (user and shipped)."""
+    return config_names("robots")
 
 
 def load_profile(name_or_path: str | Path) -> RobotProfile:
     """Load a profile by name (`paper`, `turtlebot3_burger`, …) or from a YAML path."""
     path = Path(name_or_path)
     if not path.suffix:
-        path = PROFILE_DIR / f"{name_or_path}.yaml"
-        if not path.is_file():
-            raise ConfigError(f"unknown robot profile {name_or_path!r} (have: {', '.join(available_profiles())})")
+        try:
+            path = find_config(f"robots/{name_or_path}.yaml")
+        except ConfigError:
+            raise ConfigError(f"unknown robot profile {name_or_path!r} (have: {', '.join(available_profiles())})") from None
     data = load_yaml(path)
     try:
         return from_dict(RobotProfile, data)

@@ -1,6 +1,6 @@
 """Worlds: obstacles (polygons, circles, optionally moving), walls, start and goal.
 
-A `Scenario` is one world as a user writes it (YAML, `configs/scenarios/`). `Worlds` packs many
+A `Scenario` is one world as a user writes it (YAML, `scenarios/` on the config path). `Worlds` packs many
 scenarios into padded arrays so ray casting and collision checks run batched over environments.
 `paper_scenarios` is the seeded random generator of the paper's benchmark (REFERENCE §2).
 """
@@ -13,10 +13,10 @@ from typing import Literal
 
 import numpy as np
 
-from locus_runtime.config import CONFIG_DIR, ConfigError, from_dict, load_yaml
+from locus_runtime.config import SHIPPED_CONFIG_DIR, ConfigError, config_names, find_config, from_dict, load_yaml
 from locus_runtime.profiles import WorldConfig
 
-SCENARIO_DIR = CONFIG_DIR / "scenarios"
+SCENARIO_DIR = SHIPPED_CONFIG_DIR / "scenarios"  # the shipped ones; a user's config dir can add more
 
 
 @dataclass(frozen=True)
@@ -87,10 +87,13 @@ class Scenario:
 
 
 def load_scenario(path: str | Path) -> Scenario:
-    """Load and validate a scenario YAML (a bare name is looked up in configs/scenarios/)."""
+    """Load and validate a scenario YAML (a bare name is looked up in scenarios/ on the config path)."""
     path = Path(path)
     if not path.suffix:
-        path = SCENARIO_DIR / f"{path}.yaml"
+        try:
+            path = find_config(f"scenarios/{path}.yaml")
+        except ConfigError:
+            raise ConfigError(f"unknown scenario {str(path)!r} (have: {', '.join(config_names('scenarios'))})") from None
     data = load_yaml(path)
     try:
         return from_dict(Scenario, data)

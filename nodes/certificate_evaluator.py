@@ -3,13 +3,17 @@
 A fresh scan is evaluated as soon as it arrives (with `goal_sync_s` > 0 it first waits, bounded, for
 odometry of the same instant). When the lidar is slower than control (LDS-01: 5 Hz), the last scan is
 re-evaluated with the current goal once a control period (+ `stale_grace_s`) passes without a new
-one, flagged `stale_scan` with its age — the paper's hardware behaviour.
+one, flagged `stale_scan` with its age — the paper's hardware behaviour — but first expressed in the
+base frame of its goal with the odometry since the scan (`stale_scan.reuse_scan`): the robot may
+have turned 30° since. Where odometry does not cover both stamps the re-use is withheld (logged
+once, counted): the supervisor then decides on fresh scans only, at the lidar's rate.
 """
 from __future__ import annotations
 
 import math
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -17,9 +21,11 @@ import numpy as np
 
 from locus_runtime import messages as m
 from locus_runtime.certificates import default_checkpoint, load_checkpoint
+from locus_runtime.config import ConfigError
 from locus_runtime.lidar import ranges_to_points
 from locus_runtime.lookahead import CandidateEvaluator, candidate_motions
 from locus_runtime.node import Node
+from locus_runtime.stale_scan import PoseHistory, reuse_scan, scan_pose_time
 
 
 @dataclass(frozen=True)
@@ -29,6 +35,15 @@ class Params:
     goal_sync_s: float = 0.0  # wall seconds to wait for odometry stamped at the scan's instant
     max_scan_age_s: float = 1.0  # older scans are not re-used: the supervisor's fail-safe takes over
     threads: int = 1
+    compensate_stale: bool = True  # re-express a re-used scan with the odometry since it was taken
+    odom_history_s: float = 2.0  # odometry kept to look up a scan's pose; must cover max_scan_age_s
+    max_odom_gap_s: float = 0.2  # no pose interpolated across a longer gap between odometry samples
+
+    def __post_init__(self):
+        if self.max_odom_gap_s <= 0:
+            raise ConfigError("max_odom_gap_s: must be positive")
+        if self.compensate_stale and self.odom_history_s < self.max_scan_age_s:
+            raise ConfigError(f"odom_history_s: must cover max_scan_age_s ({self.max_scan_age_s} s)")
 
 
 class CertificateEvaluator(Node):
@@ -52,16 +67,23 @@ class CertificateEvaluator(Node):
         self.evaluate_fn = CandidateEvaluator(self.model, candidate_motions(self.profile.grid(), self.profile.control_dt))
         self.points = None  # latest scan as points (R, 2)
         self.scan_t = -math.inf
+        self.scan_pose_t = -math.inf  # the instant whose odometry pose the scan's points are relative to
         self.scan_seq = 0
+        self.history = PoseHistory(self.params.odom_history_s, self.params.max_odom_gap_s)
+        self.withheld_seq = 0  # last scan whose re-use odometry could not compensate
+        self.withheld_scans = 0
         self.scan_origin = None
         self.pending = False  # a fresh scan not yet evaluated
         self.goal = None
         self.goal_t = -math.inf
+        self.goals = deque(maxlen=8)  # recent (stamp, goal): a stale scan takes the newest odometry covers
         self.last_eval_t = -math.inf
         self.sync_timer: threading.Timer | None = None
         self.pub = self.publisher("certificates")
         self.subscribe("scan", self.on_scan)
         self.subscribe("goal_relative", self.on_goal)
+        if self.params.compensate_stale:
+            self.subscribe("odom", self.on_odom)
         self.evaluate_fn(np.zeros((1, self.profile.lidar.n_rays, 2)) + 1.0, np.ones((1, 2)))  # compile before ready
         self.log("checkpoint", path=str(path), profile=self.meta.get("profile"))
 
@@ -71,6 +93,7 @@ class CertificateEvaluator(Node):
             raise ValueError("NaN range in scan")
         self.points = ranges_to_points(ranges, self.profile.lidar)
         self.scan_t = m.stamp_seconds(msg.header.stamp)
+        self.scan_pose_t = scan_pose_time(self.scan_t, msg.time_increment, len(msg.ranges))
         self.scan_seq += 1
         self.scan_origin = raw.origin_ns
         self.pending = True
@@ -88,11 +111,18 @@ class CertificateEvaluator(Node):
             if self.pending and self.scan_seq == seq and not self.stop_event.is_set():
                 self.evaluate(fresh=True)
 
+    def on_odom(self, msg, raw) -> None:
+        pose = m.pose_xyyaw(msg.pose.pose)
+        if not all(map(math.isfinite, pose)):
+            raise ValueError("non-finite odometry pose")
+        self.history.add(m.stamp_seconds(msg.header.stamp), pose)
+
     def on_goal(self, msg, raw) -> None:
         goal = np.array([msg.x, msg.y], dtype=np.float64)
         if not np.isfinite(goal).all():
             raise ValueError("non-finite goal")
         self.goal, self.goal_t = goal, m.stamp_seconds(msg.header.stamp)
+        self.goals.append((self.goal_t, goal))
         if self.pending and (self.params.goal_sync_s <= 0 or self.goal_t >= self.scan_t - 1e-9):
             self.evaluate(fresh=True)
 
@@ -102,17 +132,31 @@ class CertificateEvaluator(Node):
         now = self.clock.now()
         if now - self.last_eval_t >= self.profile.control_dt + self.params.stale_grace_s - 1e-9 \
                 and now - self.scan_t <= self.params.max_scan_age_s:
-            self.evaluate(fresh=False)
+            if not self.params.compensate_stale:
+                self.evaluate(False, self.points, self.goal)
+                return
+            reused = reuse_scan(self.points, self.scan_pose_t, self.goals, self.history)
+            if reused is not None:
+                self.evaluate(False, *reused)
+            elif self.withheld_seq != self.scan_seq:  # retried every tick: counted once per scan
+                self.withheld_seq = self.scan_seq
+                self.withheld_scans += 1
+                if self.withheld_scans == 1:
+                    self.log("stale_scan_withheld", level="warn", scan_pose_t=self.scan_pose_t, goal_t=self.goal_t,
+                             odometry=self.history.span(), reason="odometry does not cover the scan and goal stamps")
 
-    def evaluate(self, fresh: bool) -> None:
+    def evaluate(self, fresh: bool, points: np.ndarray | None = None, goal: np.ndarray | None = None) -> None:
+        """Certificates of `points` with `goal` (default: the latest scan and goal, as received)."""
+        points = self.points if points is None else points
+        goal = self.goal if goal is None else goal
         start = time.perf_counter()
-        vals = self.evaluate_fn(self.points[None], self.goal[None])
+        vals = self.evaluate_fn(points[None], goal[None])
         stamp = self.scan_t if fresh else self.clock.now()
         self.pending = False
         self.last_eval_t = stamp
         msg = m.make("locus_msgs/msg/CertificateState", stamp, "base_link",
                      h=float(vals.h[0]), v=float(vals.V[0]), goal_range=float(vals.rho[0]),
-                     goal_bearing=float(math.atan2(self.goal[1], self.goal[0])),
+                     goal_bearing=float(math.atan2(goal[1], goal[0])),
                      candidate_v=self.grid[:, 0], candidate_omega=self.grid[:, 1],
                      h_next=vals.h_next[0], v_next=vals.V_next[0],
                      cbf_feasible=bool((vals.h_next[0] <= (1 - self.profile.controller.alpha_h) * vals.h[0]).any()),
@@ -123,6 +167,8 @@ class CertificateEvaluator(Node):
     def teardown(self) -> None:
         if self.sync_timer is not None:
             self.sync_timer.cancel()
+        if getattr(self, "withheld_scans", 0):
+            self.log("stale_scan_withheld_total", level="warn", scans=self.withheld_scans)
 
 
 NODE = CertificateEvaluator

@@ -17,9 +17,9 @@ import numpy as np
 
 from locus_runtime import messages as m
 from locus_runtime.config import ConfigError
-from locus_runtime.dynamics import body_twist, step
 from locus_runtime.node import Node
-from locus_runtime.world import Worlds, load_scenario
+from locus_runtime.plant import Plant
+from locus_runtime.world import load_scenario
 
 
 @dataclass(frozen=True)
@@ -48,26 +48,16 @@ class SimWorld(Node):
         if not self.graph.use_sim_time:
             raise ConfigError("use_sim_time: sim_world is the clock source; set use_sim_time: true")
         self.scenario = load_scenario(self.graph.scenario)
-        self.world = Worlds([self.scenario])
-        self.pose = np.asarray(self.scenario.start, dtype=np.float64)
-        self.goal = np.asarray(self.scenario.goal, dtype=np.float64)
+        self.plant = Plant(self.scenario, self.profile)
         self.wheels = np.zeros(2)  # commanded wheel speeds (rad/s), held
-        self.wheel_angle = np.zeros(2)
         self.cmd_source_t = -math.inf  # stamp of the scan the held command derives from
         self.cmd_cond = threading.Condition()
         self.rng = np.random.default_rng(self.params.seed)
-        self.min_clearance = math.inf
-        self.collided = self.reached = False
-        self.alive: set[str] = set()
         # ground truth is the simulated lidar's input: with lockstep a lost scan-instant sample stalls the
         # plant for lockstep_timeout_s, so it is never dropped (a slow subscriber slows the simulation)
         self.pub = {k: self.publisher(k, block=k == "ground_truth")
                     for k in ("clock", "ground_truth", "wheel_state", "imu", "sim_status")}
         self.subscribe("wheel_cmd", self.on_wheel_cmd)
-        self.bus.watch_nodes(self.on_node)
-
-    def on_node(self, name: str, alive: bool) -> None:
-        (self.alive.add if alive else self.alive.discard)(name)
 
     def on_wheel_cmd(self, msg, raw) -> None:
         wheels = np.array([msg.left_velocity, msg.right_velocity], dtype=np.float64)
@@ -79,44 +69,22 @@ class SimWorld(Node):
             self.cmd_cond.notify_all()
 
     def publish_state(self, t: float, k: int) -> None:
-        x, y, th = self.pose
-        v, w = body_twist(self.wheels, self.profile.wheel_radius, self.profile.wheel_separation)
-        ticks = np.floor(self.wheel_angle / (2 * math.pi) * self.params.ticks_per_rev).astype(np.int64)
+        plant = self.plant
+        x, y, th = plant.pose
+        v, w = plant.twist
+        ticks = np.floor(plant.wheel_angle / (2 * math.pi) * self.params.ticks_per_rev).astype(np.int64)
         self.pub["ground_truth"].put(m.odometry(t, x, y, th, v, w, frame_id="world"))
         self.pub["wheel_state"].put(m.make("locus_msgs/msg/WheelState", t, "base_link",
                                            left_ticks=int(ticks[0]), right_ticks=int(ticks[1]),
-                                           left_position=float(self.wheel_angle[0]),
-                                           right_position=float(self.wheel_angle[1]),
-                                           left_velocity=float(self.wheels[0]), right_velocity=float(self.wheels[1])))
+                                           left_position=float(plant.wheel_angle[0]),
+                                           right_position=float(plant.wheel_angle[1]),
+                                           left_velocity=float(plant.wheels[0]), right_velocity=float(plant.wheels[1])))
         yaw = th + (self.rng.normal(0, self.params.imu_yaw_noise_std) if self.params.imu_yaw_noise_std else 0.0)
         self.pub["imu"].put(m.imu(t, yaw, w))
         self.pub["clock"].put(m.clock(t))
         status_every = max(1, int(round(1.0 / (self.params.status_hz * self.profile.sim_dt))))
-        if k % status_every == 0 or self.collided or self.reached:
-            self.pub["sim_status"].put(m.make(
-                "locus_msgs/msg/SimStatus", t, "world", sim_time=t, x=float(x), y=float(y), theta=float(th),
-                clearance=float(self.clearance), min_clearance=float(self.min_clearance),
-                collided=self.collided, reached=self.reached, goal_x=float(self.goal[0]), goal_y=float(self.goal[1])))
-
-    def check(self, t: float) -> None:
-        if self.world.has_motion:
-            self.world.set_time(t)
-        self.clearance = float(self.world.clearance(self.pose[None, None, :2])[0, 0])
-        self.min_clearance = min(self.min_clearance, self.clearance)
-        if self.clearance <= self.profile.robot_radius:
-            self.collided = True
-        if np.linalg.norm(self.pose[:2] - self.goal) < self.profile.goal_tolerance:
-            self.reached = True
-
-    def wait_for_nodes(self) -> bool:
-        want = set(self.params.start_after)
-        deadline = time.monotonic() + self.params.start_timeout_s
-        while not want <= self.alive:
-            if self.stop_event.wait(0.02):
-                return False
-            if time.monotonic() > deadline:
-                raise ConfigError(f"nodes.{self.name}.params.start_after: never saw {sorted(want - self.alive)}")
-        return True
+        if k % status_every == 0 or plant.done:
+            self.pub["sim_status"].put(m.make("locus_msgs/msg/SimStatus", t, "world", **plant.status_fields(t)))
 
     def wait_for_command(self, t: float) -> None:
         deadline = time.monotonic() + self.params.lockstep_timeout_s
@@ -129,7 +97,7 @@ class SimWorld(Node):
                 self.cmd_cond.wait(min(left, 0.05))
 
     def spin(self) -> None:
-        if not self.wait_for_nodes():
+        if not self.wait_for_nodes(self.params.start_after, self.params.start_timeout_s):
             return
         dt, speed = self.profile.sim_dt, self.graph.speed
         scan_every = scan_period_steps(self.profile)
@@ -138,28 +106,25 @@ class SimWorld(Node):
         wall0 = time.monotonic()
         k = 0
         t = 0.0
-        self.check(t)
+        self.plant.judge(t)
         self.publish_state(t, k)
         while not self.stop_event.is_set():
             if self.params.lockstep and k % scan_every == 0:
                 self.wait_for_command(t)
             with self.cmd_cond:
                 wheels = self.wheels.copy()
-            u = body_twist(wheels, self.profile.wheel_radius, self.profile.wheel_separation)
-            if not (self.collided or self.reached):
-                self.pose = step(self.pose[None], u[None], dt)[0]
-                self.wheel_angle += wheels * dt
             k += 1
             t = k * dt
-            self.check(t)
+            self.plant.advance(wheels, dt, t)
             ahead = wall0 + t / speed - time.monotonic()
             if ahead > 0:
                 self.stop_event.wait(ahead)
             self.publish_state(t, k)
 
     def teardown(self) -> None:
-        self.log("sim_end", lockstep_misses=getattr(self, "lockstep_misses", 0), collided=getattr(self, "collided", None),
-                 reached=getattr(self, "reached", None))
+        plant = getattr(self, "plant", None)
+        self.log("sim_end", lockstep_misses=getattr(self, "lockstep_misses", 0),
+                 collided=plant is not None and plant.collided, reached=plant is not None and plant.reached)
 
 
 NODE = SimWorld

@@ -13,8 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from locus_runtime import messages as m
-from locus_runtime.controller import MODE_NAMES, HybridController, HybridState
-from locus_runtime.lookahead import CandidateValues
+from locus_runtime.controller import MODE_NAMES, CandidateValues, HybridController, HybridState
 from locus_runtime.node import Node
 
 FAILSAFE = 2

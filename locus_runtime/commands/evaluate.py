@@ -55,6 +55,12 @@ def evaluate(
     timing_samples: int = typer.Option(200, help="Single-robot decisions timed per controller."),
     threads: int = typer.Option(2, help="Torch threads for the batched episodes (timing uses 1)."),
     quick: bool = typer.Option(False, help="Smoke run: 10 environments, 20 timed decisions."),
+    scan_hz: Optional[float] = typer.Option(
+        None, help="Lidar rate (default: the profile's lidar.scan_hz). Below the control rate, control steps "
+                   "without a new scan re-use the last one; the control rate or more: a fresh scan every step."),
+    compensation: bool = typer.Option(
+        True, "--compensation/--no-compensation",
+        help="Express a re-used scan at the current pose with the motion since it was taken (default) or as seen."),
 ):
     """Run every controller on the same environments (batched) and report safety, goal rate, timing."""
     import numpy as np
@@ -72,6 +78,9 @@ def evaluate(
     if quick:
         envs, timing_samples = 10, 20
     prof = load_profile(profile)
+    lidar_hz = prof.lidar.scan_hz if scan_hz is None else scan_hz
+    if lidar_hz <= 0:
+        raise typer.BadParameter(f"must be positive, got {lidar_hz}", param_hint="--scan-hz")
     names = [c.strip() for c in controllers.split(",") if c.strip()]
     scenarios = [load_scenario(p) for p in scenario] if scenario else paper_scenarios(envs, seed, prof.world)
     results, episodes = {}, {}
@@ -84,17 +93,22 @@ def evaluate(
             torch.set_num_threads(threads)
             start = time.perf_counter()
             ep = run_episodes(policy, Worlds(scenarios), prof, seed=seed, robot_radius=robot_radius,
-                              progress=lambda k, n: bar.update(task, completed=k + 1))
+                              progress=lambda k, n: bar.update(task, completed=k + 1),
+                              scan_hz=lidar_hz, compensate=compensation)
             wall = time.perf_counter() - start
             bar.update(task, completed=bar.tasks[task].total)
             torch.set_num_threads(1)
             dt = time_decisions(policy, timing_obs) * 1e3
             torch.set_num_threads(threads)
             results[name] = {**ep.summary(), "decision_ms_p50": float(np.percentile(dt, 50)),
-                             "decision_ms_p99": float(np.percentile(dt, 99)), "wall_s": wall}
+                             "decision_ms_p99": float(np.percentile(dt, 99)), "wall_s": wall,
+                             "scan_hz": lidar_hz, "stale_compensation": compensation}
             episodes[name] = ep
     table = markdown_table(results)
     print(table)
+    if lidar_hz * prof.control_dt < 1 - 1e-9:
+        how = "re-expressed at the current pose" if compensation else "re-used as seen (--no-compensation)"
+        console.print(f"lidar {lidar_hz:g} Hz, control {1 / prof.control_dt:g} Hz: stale scans {how}")
     if json_path:
         json_path.parent.mkdir(parents=True, exist_ok=True)
         json_path.write_text(json.dumps(results, indent=2))

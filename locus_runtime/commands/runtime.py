@@ -19,7 +19,7 @@ app = typer.Typer()
 topic_app = typer.Typer(help="Inspect the topics of a running robot.", no_args_is_help=True)
 app.add_typer(topic_app, name="topic")
 
-DEFAULT_GRAPH = "configs/sim.yaml"
+DEFAULT_GRAPH = "sim"  # a name: found on the config path (the shipped configs/sim.yaml)
 
 
 def _bus(robot: Optional[str], endpoint: Optional[str]):
@@ -37,29 +37,25 @@ EndpointOpt = typer.Option(None, "--endpoint", help="router endpoint tcp/host:po
 
 @app.command()
 def sim(
-    scenario: Optional[str] = typer.Option(None, help="scenario name in configs/scenarios/ or a YAML path"),
+    scenario: Optional[str] = typer.Option(None, help="scenario name (scenarios/ on the config path) or a YAML path"),
     checkpoint: Optional[Path] = typer.Option(None, help="certificates checkpoint (default: the profile's shipped one)"),
     json_path: Optional[Path] = typer.Option(None, "--json", help="outcome JSON path (default: in the run folder)"),
     png: Optional[Path] = typer.Option(None, help="trajectory PNG path (default: in the run folder)"),
     timeout: Optional[float] = typer.Option(None, help="sim-time limit in s (default: the profile's episode length)"),
     speed: Optional[float] = typer.Option(None, help="sim speed relative to real time (sim clock all nodes follow)"),
-    graph: Path = typer.Option(Path(DEFAULT_GRAPH), help="graph YAML"),
+    graph: Path = typer.Option(Path(DEFAULT_GRAPH), help="graph name on the config path, or a YAML path"),
     out: Optional[Path] = typer.Option(None, help="run folder (default: runs/sim/<scenario>-<time>)"),
     headless: bool = typer.Option(False, help="no live status line: plain progress lines (for CI / logs)"),
     record: Optional[Path] = typer.Option(None, help="record the whole bus to this MCAP file (`locus check` re-runs it)"),
     verbose: bool = typer.Option(False, "-v", "--verbose", help="stream every node's log lines"),
 ):
     """Drive the simulated robot to its goal across the real node processes; print and save the outcome."""
-    from rich.console import Console  # noqa: PLC0415
-
-    from locus_runtime.certificates import default_checkpoint  # noqa: PLC0415
-    from locus_runtime.launcher import REPO_ROOT  # noqa: PLC0415
+    from locus_runtime.commands.episode import resolve_checkpoint, run_episode  # noqa: PLC0415
     from locus_runtime.node import load_graph  # noqa: PLC0415
     from locus_runtime.profiles import load_profile  # noqa: PLC0415
-    from locus_runtime.sim_session import run_sim, save_outcome  # noqa: PLC0415
     from locus_runtime.world import load_scenario  # noqa: PLC0415
 
-    g = load_graph(graph if graph.is_absolute() or graph.exists() else REPO_ROOT / graph)
+    g = load_graph(graph)
     changes = {}
     if scenario:
         changes["scenario"] = scenario
@@ -69,73 +65,43 @@ def sim(
         changes["speed"] = speed
     g = g.replace(**changes)
     profile = load_profile(g.profile)
-    ckpt = Path(g.checkpoint) if g.checkpoint else default_checkpoint(profile.name)
-    if not ckpt.is_file():
-        raise FileNotFoundError(f"checkpoint {ckpt} does not exist (train one with `locus train --profile "
-                                f"{profile.name}` or pass --checkpoint)")
+    ckpt = resolve_checkpoint(g, profile)
     sc = load_scenario(g.scenario)
     run_dir = out or Path("runs") / "sim" / f"{sc.name}-{time.strftime('%Y%m%d-%H%M%S')}"
-    run_dir.mkdir(parents=True, exist_ok=True)
-    console = Console(stderr=True)
-    log_file = (run_dir / "nodes.log").open("w")
-
-    def sink(line: str) -> None:
-        log_file.write(line + "\n")
-        if verbose or " ERROR " in line or "[launcher]" in line:
-            console.print(line, markup=False, highlight=False)
-
-    limit = timeout or profile.episode_s
-    console.print(f"locus sim: profile {profile.name}, scenario {sc.name}, checkpoint {ckpt}, speed {g.speed}×, "
-                  f"limit {limit} s sim time; logs in {run_dir / 'nodes.log'}", highlight=False)
-    if headless or not console.is_terminal:
-        last = [0.0]
-
-        def show(line: str) -> None:
-            if time.monotonic() - last[0] >= 1.0:
-                last[0] = time.monotonic()
-                console.print(line, highlight=False, soft_wrap=True)
-        outcome = run_sim(g, limit, run_dir, sink=sink, on_status=show, record=record)
-    else:
-        from rich.live import Live  # noqa: PLC0415
-
-        with Live(console=console, refresh_per_second=8, transient=False) as live:
-            outcome = run_sim(g, limit, run_dir, sink=sink, on_status=lambda s: live.update(s), record=record)
-    log_file.close()
-    json_out = json_path or run_dir / "outcome.json"
-    png_out = png or run_dir / "trajectory.png"
-    save_outcome(outcome, json_out, png_out, sc, profile.goal_tolerance)
-    verdict = ("[red]COLLIDED[/red]" if outcome.collided else "[green]REACHED[/green]" if outcome.reached
-               else f"[yellow]NOT REACHED ({outcome.end_reason})[/yellow]")
-    when = f" in {outcome.time_s:.2f} s" if outcome.reached else ""
-    console.print(f"{verdict}{when} — min clearance {outcome.min_clearance_m:.3f} m, "
-                  f"{outcome.mode_switches} mode switches, {outcome.wall_s:.1f} s wall")
-    console.print(f"outcome {json_out}\ntrajectory {png_out}", highlight=False)
-    if record:
-        console.print(f"recording {record} (re-run it: locus check {record})", highlight=False)
-    print(json.dumps(outcome.summary()))
-    raise typer.Exit(0 if outcome.reached and not outcome.collided else 1)
+    run_episode(g, profile, sc, timeout or profile.episode_s, run_dir, checkpoint=ckpt, headless=headless,
+                verbose=verbose, record=record, json_path=json_path, png=png)
 
 
 @app.command()
 def launch(
-    graph: Path = typer.Argument(..., help="graph YAML (configs/sim.yaml, configs/turtlebot3_burger.yaml, …)"),
+    graph: Path = typer.Argument(..., help="graph name on the config path (sim, turtlebot3_burger, …) or a YAML path"),
     out: Optional[Path] = typer.Option(None, help="run folder for the resolved graph (default: a temp folder)"),
     record: Optional[Path] = typer.Option(None, help="record the whole bus to this MCAP file"),
+    host: Optional[str] = typer.Option(None, "--host", help="run only this host's nodes of a graph split across "
+                                       "`hosts` (robot, laptop); the router only if this host runs it"),
+    endpoint: Optional[str] = typer.Option(None, "--endpoint", help="a host without the router: reach it here, "
+                                           "tcp/ROBOT_IP:7447 (default: hosts.<host>.connect)"),
 ):
-    """Start the router and every node of GRAPH, stream their logs; Ctrl-C stops everything cleanly."""
+    """Start the router and every node of GRAPH (or one host's share), stream their logs; Ctrl-C stops them cleanly."""
     from locus_runtime.launcher import Launcher  # noqa: PLC0415
     from locus_runtime.node import load_graph  # noqa: PLC0415
     from locus_runtime.sim_session import write_endpoint  # noqa: PLC0415
 
     g = load_graph(graph)
-    launcher = Launcher(g, run_dir=out, record=record)
+    launcher = Launcher(g, run_dir=out, record=record, host=host, endpoint=endpoint)
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
-    launcher.start()
+    try:
+        launcher.start()
+    except RuntimeError as exc:
+        typer.secho(f"error: {exc}", fg="red", err=True)
+        raise typer.Exit(2) from None
     write_endpoint(g.robot, launcher.endpoint)
-    print(f"[launcher] robot {g.robot} on {launcher.endpoint}; pids {launcher.pids()}; Ctrl-C to stop",
-          file=sys.stderr, flush=True)
+    where = (f"router listening on {launcher.graph.bus.endpoint}, nodes via {launcher.endpoint}" if launcher.runs_router
+             else f"connected to the router at {launcher.endpoint}")
+    print(f"[launcher] robot {g.robot}{f' host {host}' if host else ''}: {where}; pids {launcher.pids()}; "
+          "Ctrl-C to stop", file=sys.stderr, flush=True)
     try:
         while not stop.wait(0.2):
             launcher.dead()  # reports each node that exits, with its code

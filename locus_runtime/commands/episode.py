@@ -1,0 +1,68 @@
+"""One episode over the real node processes, shown live and summed up: shared by `locus sim` and
+`locus rehearse`, so both print, save and exit alike (exit 0 only when reached without collision)."""
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import typer
+
+
+def resolve_checkpoint(graph, profile) -> Path:
+    """The graph's checkpoint, else the profile's shipped one; a clear error if it does not exist."""
+    from locus_runtime.certificates import default_checkpoint  # noqa: PLC0415
+
+    ckpt = Path(graph.checkpoint) if graph.checkpoint else default_checkpoint(profile.name)
+    if not ckpt.is_file():
+        raise FileNotFoundError(f"checkpoint {ckpt} does not exist (train one with `locus train --profile "
+                                f"{profile.name}` or pass --checkpoint)")
+    return ckpt
+
+
+def run_episode(graph, profile, scenario, limit_s: float, run_dir: Path, *, checkpoint: Path, headless: bool,
+                verbose: bool, record: Path | None, json_path: Path | None, png: Path | None,
+                command: str = "locus sim") -> None:
+    """Launch `graph`, show a live status line (plain lines when headless), write outcome JSON + PNG, exit."""
+    from rich.console import Console  # noqa: PLC0415
+
+    from locus_runtime.sim_session import run_sim, save_outcome  # noqa: PLC0415
+
+    run_dir.mkdir(parents=True, exist_ok=True)
+    console = Console(stderr=True)
+    log_file = (run_dir / "nodes.log").open("w")
+
+    def sink(line: str) -> None:
+        log_file.write(line + "\n")
+        if verbose or " ERROR " in line or "[launcher]" in line:
+            console.print(line, markup=False, highlight=False)
+
+    console.print(f"{command}: profile {profile.name}, scenario {scenario.name}, checkpoint {checkpoint}, "
+                  f"speed {graph.speed}×, limit {limit_s} s; logs in {run_dir / 'nodes.log'}", highlight=False)
+    if headless or not console.is_terminal:
+        last = [0.0]
+
+        def show(line: str) -> None:
+            if time.monotonic() - last[0] >= 1.0:
+                last[0] = time.monotonic()
+                console.print(line, highlight=False, soft_wrap=True)
+        outcome = run_sim(graph, limit_s, run_dir, sink=sink, on_status=show, record=record)
+    else:
+        from rich.live import Live  # noqa: PLC0415
+
+        with Live(console=console, refresh_per_second=8, transient=False) as live:
+            outcome = run_sim(graph, limit_s, run_dir, sink=sink, on_status=lambda s: live.update(s), record=record)
+    log_file.close()
+    json_out = json_path or run_dir / "outcome.json"
+    png_out = png or run_dir / "trajectory.png"
+    save_outcome(outcome, json_out, png_out, scenario, profile.goal_tolerance)
+    verdict = ("[red]COLLIDED[/red]" if outcome.collided else "[green]REACHED[/green]" if outcome.reached
+               else f"[yellow]NOT REACHED ({outcome.end_reason})[/yellow]")
+    when = f" in {outcome.time_s:.2f} s" if outcome.reached else ""
+    console.print(f"{verdict}{when} — min clearance {outcome.min_clearance_m:.3f} m, "
+                  f"{outcome.mode_switches} mode switches, {outcome.wall_s:.1f} s wall")
+    console.print(f"outcome {json_out}\ntrajectory {png_out}", highlight=False)
+    if record:
+        console.print(f"recording {record} (re-run it: locus check {record})", highlight=False)
+    print(json.dumps(outcome.summary()))
+    raise typer.Exit(0 if outcome.reached and not outcome.collided else 1)

@@ -1,0 +1,53 @@
+"""A hardware graph turned into a rehearsal: the same nodes, with fake devices in place of the robot.
+
+`rehearsal_graph` keeps every node of a TurtleBot graph (lds_driver, motor_bridge with the `opencr`
+backend, odometry, evaluator, supervisor, fault monitor) with its parameters, and changes only what
+ties it to one physical robot: the serial ports point at the fakes' pty links in the run folder, the
+router takes a free loopback port, odometry starts at the scenario's start with its goal (so odom =
+world, as in `locus sim`), and a `fake_turtlebot` node — plant, fake OpenCR, fake LDS — joins it.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+from locus_runtime.config import ConfigError
+from locus_runtime.node import BusConfig, GraphConfig, NodeSpec
+from locus_runtime.world import load_scenario
+
+FAKE = "fake_turtlebot"
+LIDAR_MODULE = "nodes.lds_driver"
+
+
+def rehearsal_graph(graph: GraphConfig, scenario: str, device_dir: Path, lidar_model: str | None = None,
+                    checkpoint: str | None = None) -> GraphConfig:
+    """`graph` (a hardware graph) wired to fake devices under `device_dir`, in `scenario`."""
+    sc = load_scenario(scenario)
+    device_dir = Path(device_dir).resolve()
+    lidar_link, opencr_link = str(device_dir / "ttyUSB0"), str(device_dir / "ttyACM0")
+    nodes: dict[str, NodeSpec] = {}
+    models = set()
+    for name, spec in graph.nodes.items():
+        params = dict(spec.params)
+        module = graph.module_of(name)
+        if module == LIDAR_MODULE:
+            params["port"] = lidar_link
+            if lidar_model:
+                params["model"] = lidar_model
+            models.add(params.get("model", "lds01"))
+        elif module == "nodes.motor_bridge" and params.get("backend") == "opencr":
+            params["port"] = opencr_link
+        elif module == "nodes.odometry":
+            params["initial_pose"] = list(sc.start)
+            params["goal"] = list(sc.goal)
+        nodes[name] = NodeSpec(spec.module, spec.required, params)
+    if len(models) != 1:
+        raise ConfigError(f"nodes: a rehearsal needs exactly one {LIDAR_MODULE} node, found {len(models)}")
+    if not any(s.params.get("port") == opencr_link for s in nodes.values()):
+        raise ConfigError("nodes.motor_bridge.params.backend: a rehearsal needs a motor_bridge with backend opencr")
+    nodes[FAKE] = NodeSpec(f"nodes.{FAKE}", False, {
+        "lidar_model": models.pop(), "lidar_link": lidar_link, "opencr_link": opencr_link,
+        "start_after": sorted(graph.nodes)})
+    host = graph.bus.endpoint[4:].rsplit(":", 1)[0]
+    bus = BusConfig(f"tcp/{'127.0.0.1' if host in ('0.0.0.0', '') else host}:0", graph.bus.router_config,
+                    graph.bus.client_config)
+    return graph.replace(nodes=nodes, scenario=scenario, bus=bus, checkpoint=checkpoint or graph.checkpoint)

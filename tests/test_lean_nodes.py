@@ -1,0 +1,61 @@
+"""Robot-side processes stay lean: only the certificate evaluator imports torch (a Raspberry Pi holds the rest)."""
+import pkgutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+import nodes
+from conftest import wait_until_alive
+from locus_runtime.bus import Bus
+from locus_runtime.launcher import Launcher
+from locus_runtime.node import load_graph
+
+REPO = Path(__file__).resolve().parent.parent
+EVALUATOR = "certificate_evaluator"
+LEAN_NODES = sorted(m.name for m in pkgutil.iter_modules(nodes.__path__) if m.name != EVALUATOR)
+MAX_RSS_MB = 60.0
+
+
+def test_every_node_but_the_evaluator_is_covered():
+    assert {"sim_world", "lidar_sim", "odometry", "supervisor", "motor_bridge", "fault_monitor", "router"} <= set(LEAN_NODES)
+
+
+@pytest.mark.parametrize("node", LEAN_NODES)
+def test_node_imports_without_torch(node):
+    code = (f"import sys, nodes.{node}; heavy = sorted({{'torch', 'matplotlib', 'scipy'}} & set(sys.modules)); "
+            "assert not heavy, heavy")
+    proc = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+
+
+def vm_rss_mb(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    raise AssertionError(f"no VmRSS for pid {pid}")
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(150)
+def test_node_processes_of_the_running_sim_graph_stay_small(tmp_path):
+    graph = load_graph("sim")
+    launcher = Launcher(graph, sink=lambda line: None, run_dir=tmp_path)
+    launcher.start()
+    try:
+        with Bus(graph.robot, launcher.endpoint) as bus:
+            wait_until_alive(bus, launcher, graph)
+        peak: dict[str, float] = {}
+        for _ in range(10):  # over a second of the episode running: scans, certificates, commands
+            for name, pid in launcher.pids().items():
+                peak[name] = max(peak.get(name, 0.0), vm_rss_mb(pid))
+            time.sleep(0.1)
+        assert not launcher.dead(), "\n".join(launcher.lines)
+    finally:
+        launcher.stop()
+    print("VmRSS MB:", {name: round(mb, 1) for name, mb in peak.items()}, f"total {sum(peak.values()):.0f}")
+    assert set(peak) == set(graph.nodes) | {"router"}
+    fat = {name: round(mb, 1) for name, mb in peak.items() if name != EVALUATOR and mb >= MAX_RSS_MB}
+    assert not fat, f"over {MAX_RSS_MB} MB resident: {fat}"
