@@ -1,12 +1,12 @@
 # TurtleBot 3 Waffle Pi on real hardware (profile turtlebot3_waffle_pi). Same nodes as the sim graph minus
-# sim_world / lidar_sim; the hardware pieces arrive with the TurtleBot issue:
+# sim_world / lidar_sim, plus the hardware pieces (docs/turtlebot3.md; `locus rehearse` runs this graph
+# against byte-exact fake devices):
 #  - lidar: nodes.lds_driver reads the LDS-01 (HLS-LFCD2, 230400 8N1, 'b' to start) or the LDS-02
 #    (LD08, 115200, transmit-only) and publishes LaserScan on `scan`; the evaluator resamples the
 #    360 (or ~384) beams to the profile's rays with lidar.resample_scan.
 #  - motor_bridge with backend opencr owns /dev/ttyACM0 (DYNAMIXEL 2.0, ID 200, 1 Mbaud): writes
 #    cmd_velocity (addr 150) and the heartbeat (addr 19), and publishes wheel_state (present_position
 #    136/140), imu (orientation 96..108) and battery (voltage 42) for odometry and the fault monitor.
-# Until those land, `locus launch` on this graph stops at validation naming the missing pieces.
 description: TurtleBot 3 waffle_pi — LDS lidar, OpenCR motor bridge, odometry, certificates, supervisor, fault monitor
 robot: tb3_waffle_pi
 profile: turtlebot3_waffle_pi

@@ -227,12 +227,17 @@ class Launcher:
     def stop(self, timeout: float = 5.0) -> dict[str, int]:
         """SIGTERM the nodes, then the recorder, then the router; SIGKILL whatever is left after `timeout`.
 
-        Returns exit codes. The recorder outlives the nodes so their last words are in the file.
+        Returns exit codes. The recorder outlives the nodes so their last words are in the file. A
+        node that waited for others (`start_after`: a simulator, a fake robot) stops after them, so
+        the motor bridge's last zero command still reaches the plant or the fake OpenCR.
         """
-        nodes = [p for p in self.procs if p.name not in ("router", RECORDER)]
+        waiters = {n for n, spec in self.graph.nodes.items() if spec.params.get("start_after")}
+        infra = ("router", RECORDER)
+        nodes = [p for p in self.procs if p.name not in infra and p.name not in waiters]
+        last_nodes = [p for p in self.procs if p.name in waiters]
         recorders = [p for p in self.procs if p.name == RECORDER]
         routers = [p for p in self.procs if p.name == "router"]
-        for group in (nodes, recorders, routers):
+        for group in (nodes, last_nodes, recorders, routers):
             for proc in group:
                 if proc.popen.poll() is None:
                     try:

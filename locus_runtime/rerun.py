@@ -21,13 +21,15 @@ import numpy as np
 from locus_runtime import bags, messages
 from locus_runtime.bags import LidarMount, ScanAdapter, Source, SourceError
 from locus_runtime.controller import EXPLORATORY, MODE_NAMES, HybridController, HybridState
-from locus_runtime.dynamics import goal_in_body
+from locus_runtime.dynamics import goal_in_body, reexpress_points
 from locus_runtime.lookahead import CandidateEvaluator, CandidateValues, candidate_motions
 from locus_runtime.profiles import RobotProfile
+from locus_runtime.stale_scan import PoseHistory, scan_pose_time
 
 CERT_TYPE = "locus_msgs/msg/CertificateState"
 MODE_TYPE = "locus_msgs/msg/ModeState"
 GOAL_TYPE = "geometry_msgs/msg/PoseStamped"
+GOAL_REL_TYPE = "locus_msgs/msg/GoalRelative"
 CMD_TYPE = "geometry_msgs/msg/TwistStamped"
 FAILSAFE = 2  # ModeState.FAILSAFE: a runtime condition (stale inputs, e-stop), not the core's choice
 MAX_DIFFERENCES = 200
@@ -35,6 +37,10 @@ MAX_DIFFERENCES = 200
 
 @dataclass(frozen=True)
 class Tolerance:
+    """Allowed |recorded − re-run| differences. V's is relative beyond |V| = 1: V grows as ρ² and
+    float32 has ~7 digits, so a far goal (V in the thousands) differs in the last bits between a
+    batch of one (the node) and the re-run's one batch of every step."""
+
     h: float = 1e-4
     V: float = 1e-4
     command: float = 1e-4
@@ -93,6 +99,37 @@ def _robots(summary) -> list[str]:
         if len(parts) >= 2:
             names.add(parts[0])
     return sorted(names)
+
+
+class StaleScans:
+    """What the evaluator paired a stale scan with: the goal it used, and the motion since the scan.
+
+    A stale certificate (slow lidar) was computed on its scan re-expressed in the frame of a later
+    `goal_relative` sample, with odometry (`stale_scan.reuse_scan`). The recording holds both: the
+    goal sample is the one whose bearing the certificate carries, and the poses come from the whole
+    recorded `odom`, interpolated exactly as the evaluator's pose history does.
+    """
+
+    def __init__(self, odoms: list, goals: list):
+        self.history = PoseHistory(span_s=math.inf)
+        for _, msg in odoms:
+            self.history.add(messages.stamp_seconds(msg.header.stamp), messages.pose_xyyaw(msg.pose.pose))
+        self.goals = [(t, msg) for t, msg in goals]
+        self.times = [t for t, _ in goals]
+
+    def inputs(self, scan, points: np.ndarray, cert, t_ns: int):
+        """(points, goal) as the evaluator saw them, or None when the recording cannot tell."""
+        end = _latest_before(self.times, t_ns)
+        for k in range(end if end is not None else -1, -1, -1):
+            msg = self.goals[k][1]
+            if msg.bearing == cert.goal_bearing:
+                a = self.history.at(scan_pose_time(messages.stamp_seconds(scan.header.stamp), scan.time_increment,
+                                                   len(scan.ranges)))
+                b = self.history.at(messages.stamp_seconds(msg.header.stamp))
+                if a is None or b is None:
+                    return None
+                return reexpress_points(points, a, b), np.array([msg.x, msg.y], dtype=np.float64)
+        return None
 
 
 def load_session(source: Source, profile: RobotProfile, robot: str | None = None, scan_topic: str | None = None,
@@ -159,7 +196,9 @@ def load_session(source: Source, profile: RobotProfile, robot: str | None = None
             cmd_by_stamp.setdefault(_stamp_ns(msg.header.stamp), messages.twist_command(msg))
         # A fresh certificate carries its scan's stamp; a stale one (slow lidar) re-uses the scan the
         # evaluator numbered scan_seq, and the fresh ones tie that numbering to the recorded scans.
-        missing, by_time, seq_offset, lost_seqs = 0, 0, None, set()
+        stale = StaleScans(_decoded(source, odom_t, bags.ODOM_TYPE),
+                           _decoded(source, topic("goal_relative", GOAL_REL_TYPE, None, "goal_relative"), GOAL_REL_TYPE))
+        missing, by_time, seq_offset, lost_seqs, uncompensated = 0, 0, None, set(), 0
         for t, cert in certs:
             key, seq = _stamp_ns(cert.header.stamp), int(cert.scan_seq)
             i = None if cert.stale_scan else by_stamp.get(key)
@@ -180,12 +219,22 @@ def load_session(source: Source, profile: RobotProfile, robot: str | None = None
                 steps.append(Step(t, None, None, cert, mode_by_stamp.get(key), cmd_by_stamp.get(key)))
                 continue
             g = np.array([cert.goal_range * math.cos(cert.goal_bearing), cert.goal_range * math.sin(cert.goal_bearing)])
-            steps.append(Step(t, points_of(i), g, cert, mode_by_stamp.get(key), cmd_by_stamp.get(key)))
+            points = points_of(i)
+            if cert.stale_scan:
+                reused = stale.inputs(scans[i][1], points, cert, t)
+                if reused is None:
+                    uncompensated += 1
+                else:
+                    points, g = reused
+            steps.append(Step(t, points, g, cert, mode_by_stamp.get(key), cmd_by_stamp.get(key)))
         if missing:
             notes.append(f"{missing} certificate(s) whose scan is missing from the recording: certificates "
                          "not re-evaluated there, supervisor re-run on the recorded values")
         if by_time:
             notes.append(f"{by_time} stale certificate(s) matched to a scan by receive time")
+        if uncompensated:
+            notes.append(f"{uncompensated} stale certificate(s) re-run on their scan as seen: the recording lacks "
+                         "the odometry or goal_relative the evaluator re-expressed it with")
         kind = "recorded_decisions"
     else:
         odoms = _decoded(source, odom_t, bags.ODOM_TYPE)
@@ -260,9 +309,10 @@ def check_session(session: Session, profile: RobotProfile, model, seed: int = 0,
         diff: dict = {}
         if s.cert is not None and s.points is not None:
             _compare(diff, mx, miss, "h", v.h[0], s.cert.h, tol.h)
-            _compare(diff, mx, miss, "V", v.V[0], s.cert.v, tol.V)
+            _compare(diff, mx, miss, "V", v.V[0], s.cert.v, tol.V * max(1.0, abs(s.cert.v)))
+            v_scale = max(1.0, float(np.max(np.abs(s.cert.v_next), initial=0.0)))
             for name, ours, theirs, t in (("h_next", v.h_next[0], s.cert.h_next, tol.h),
-                                          ("V_next", v.V_next[0], s.cert.v_next, tol.V)):
+                                          ("V_next", v.V_next[0], s.cert.v_next, tol.V * v_scale)):
                 theirs = np.asarray(theirs)
                 if theirs.shape != ours.shape:
                     diff[name] = {"recorded_len": int(theirs.size), "rerun_len": int(ours.size)}

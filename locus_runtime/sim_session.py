@@ -109,10 +109,13 @@ def status_line(watch: _Watch) -> str:
 
 def run_sim(graph: GraphConfig, timeout_s: float, run_dir: str | Path, sink: Callable[[str], None] | None = None,
             on_status: Callable[[str], None] | None = None, startup_s: float = 60.0,
-            status_every_s: float = 0.25, record: str | Path | None = None) -> SimOutcome:
+            status_every_s: float = 0.25, record: str | Path | None = None,
+            on_end: Callable[[str], None] | None = None) -> SimOutcome:
     """Launch `graph`, wait for goal / collision / `timeout_s` of sim time, stop every process.
 
-    With `record`, the whole bus is recorded to that MCAP file (the launcher's recorder process)."""
+    With `record`, the whole bus is recorded to that MCAP file (the launcher's recorder process).
+    `on_end(reason)` is called once the outcome is decided, before the processes are stopped (whose
+    shutdown, e.g. the fault monitor seeing its peers leave, is then no news)."""
     from locus_runtime.world import load_scenario  # noqa: PLC0415
 
     scenario = load_scenario(graph.scenario)
@@ -157,6 +160,8 @@ def run_sim(graph: GraphConfig, timeout_s: float, run_dir: str | Path, sink: Cal
             if on_status is not None:
                 on_status(status_line(watch))
     finally:
+        if on_end is not None:
+            on_end(end_reason)
         codes = launcher.stop()
     counters = {name: {k: rec[k] for k in ("counters", "sent") if k in rec} for name, rec in shutdown_records(launcher).items()}
     with watch.lock:

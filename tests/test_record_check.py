@@ -19,7 +19,7 @@ from locus_runtime import bags, messages as m, rerun
 from locus_runtime.bus import TOPICS
 from locus_runtime.certificates import Certificates, load_checkpoint, metadata_for, save_checkpoint
 from locus_runtime.controller import MODE_NAMES, HybridController, HybridState
-from locus_runtime.dynamics import goal_in_body, step
+from locus_runtime.dynamics import goal_in_body, reexpress_points, step
 from locus_runtime.lidar import cast_ranges, ranges_to_points
 from locus_runtime.lookahead import CandidateEvaluator, CandidateValues, candidate_motions
 from locus_runtime.mcap_io import McapSink, json_metadata
@@ -54,7 +54,9 @@ def record_session(path, profile, checkpoint, steps=60, lidar_every=2, seed=0, w
         for k in range(steps):
             t = round(k * profile.control_dt, 6)
             goal = goal_in_body(pose[None], worlds.goals)[0]
-            put("odom", m.odometry(t, *pose, 0.0, 0.0), t, 0)
+            odom = m.odometry(t, *pose, 0.0, 0.0)
+            put("odom", odom, t, 0)
+            odom_pose = np.array(m.pose_xyyaw(m.decode(m.encode(odom), TOPICS["odom"]).pose.pose))
             put("goal_relative", m.make("locus_msgs/msg/GoalRelative", t, "base_link", x=goal[0], y=goal[1],
                                         range=float(np.hypot(*goal)), bearing=float(math.atan2(goal[1], goal[0])),
                                         goal_x=worlds.goals[0, 0], goal_y=worlds.goals[0, 1]), t, 100)
@@ -65,11 +67,13 @@ def record_session(path, profile, checkpoint, steps=60, lidar_every=2, seed=0, w
                     put("scan", scan, t, 200)
                 decoded = m.decode(m.encode(scan), TOPICS["scan"])  # the evaluator sees float32 ranges
                 points = ranges_to_points(m.scan_ranges(decoded, profile.lidar), profile.lidar)
-                scan_seq, scan_t = scan_seq + 1, t
+                scan_seq, scan_t, scan_pose = scan_seq + 1, t, odom_pose
             if not with_decisions:
                 pose = step(pose[None], np.zeros((1, 2)) + [profile.v_max / 2, 0.3], profile.control_dt)[0]
                 continue
-            vals = evaluate(points[None], goal[None])
+            # a stale scan is re-used in the current base frame, moved by odometry (the evaluator's rule)
+            seen = points if fresh else reexpress_points(points, scan_pose, odom_pose)
+            vals = evaluate(seen[None], goal[None])
             stamp = scan_t if fresh else t
             cert = m.make("locus_msgs/msg/CertificateState", stamp, "base_link", h=float(vals.h[0]),
                           v=float(vals.V[0]), goal_range=float(vals.rho[0]),

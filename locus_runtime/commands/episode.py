@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import threading
 import time
 from pathlib import Path
 
@@ -31,10 +32,11 @@ def run_episode(graph, profile, scenario, limit_s: float, run_dir: Path, *, chec
     run_dir.mkdir(parents=True, exist_ok=True)
     console = Console(stderr=True)
     log_file = (run_dir / "nodes.log").open("w")
+    ended = threading.Event()  # from then on node errors are the shutdown's (peers leaving), not news
 
     def sink(line: str) -> None:
         log_file.write(line + "\n")
-        if verbose or " ERROR " in line or "[launcher]" in line:
+        if verbose or (not ended.is_set() and (" ERROR " in line or "[launcher]" in line)):
             console.print(line, markup=False, highlight=False)
 
     console.print(f"{command}: profile {profile.name}, scenario {scenario.name}, checkpoint {checkpoint}, "
@@ -46,12 +48,14 @@ def run_episode(graph, profile, scenario, limit_s: float, run_dir: Path, *, chec
             if time.monotonic() - last[0] >= 1.0:
                 last[0] = time.monotonic()
                 console.print(line, highlight=False, soft_wrap=True)
-        outcome = run_sim(graph, limit_s, run_dir, sink=sink, on_status=show, record=record)
+        outcome = run_sim(graph, limit_s, run_dir, sink=sink, on_status=show, record=record,
+                          on_end=lambda _: ended.set())
     else:
         from rich.live import Live  # noqa: PLC0415
 
         with Live(console=console, refresh_per_second=8, transient=False) as live:
-            outcome = run_sim(graph, limit_s, run_dir, sink=sink, on_status=lambda s: live.update(s), record=record)
+            outcome = run_sim(graph, limit_s, run_dir, sink=sink, on_status=lambda s: live.update(s), record=record,
+                              on_end=lambda _: ended.set())
     log_file.close()
     json_out = json_path or run_dir / "outcome.json"
     png_out = png or run_dir / "trajectory.png"

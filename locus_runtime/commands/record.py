@@ -194,7 +194,7 @@ def check(
     lidar_flipped: bool = typer.Option(False, help="lidar mounted upside down (with --lidar-mount)"),
     seed: Optional[int] = typer.Option(None, help="supervisor's sampling seed (default: the recorded graph's, else 0)"),
     tol_h: float = typer.Option(1e-4, help="tolerance on h (and h')"),
-    tol_v: float = typer.Option(1e-4, help="tolerance on V (and V')"),
+    tol_v: float = typer.Option(1e-4, help="tolerance on V (and V'), relative where |V| > 1"),
     tol_cmd: float = typer.Option(1e-4, help="tolerance on the command (m/s, rad/s)"),
 ):
     """Re-run the certificate evaluator + supervisor offline; exit 1 if they diverge from the recording."""
