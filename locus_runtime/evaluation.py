@@ -20,7 +20,7 @@ import numpy as np
 from locus_runtime.dynamics import goal_in_body, reexpress_points, step
 from locus_runtime.lidar import scan_points
 from locus_runtime.policy import Observation, Policy
-from locus_runtime.profiles import RobotProfile
+from locus_runtime.profiles import RobotProfile, scan_period_steps
 from locus_runtime.world import Worlds
 
 
@@ -59,13 +59,6 @@ def observe(worlds: Worlds, poses: np.ndarray, idx: np.ndarray, profile: RobotPr
     goals = worlds.goals[idx]
     return Observation(points=scan_points(worlds, poses, profile.lidar, rng, env=idx),
                        goal=goal_in_body(poses, goals), pose=poses, goal_world=goals)
-
-
-def scan_period_steps(scan_hz: float, sim_dt: float) -> int:
-    """Plant steps between lidar scans (the simulated lidar node counts the same way)."""
-    if not scan_hz > 0:
-        raise ValueError(f"scan_hz: must be positive, got {scan_hz}")
-    return max(1, int(round(1.0 / (scan_hz * sim_dt))))
 
 
 def run_episodes(policy: Policy, worlds: Worlds, profile: RobotProfile, seed: int = 0,

@@ -47,6 +47,13 @@ class LidarConfig:
         return np.linspace(-fov / 2, fov / 2, self.n_rays)
 
 
+def scan_period_steps(scan_hz: float, sim_dt: float) -> int:
+    """Plant steps between lidar scans: the simulated lidar node and the benchmark count alike."""
+    if not scan_hz > 0:
+        raise ValueError(f"scan_hz: must be positive, got {scan_hz}")
+    return max(1, int(round(1.0 / (scan_hz * sim_dt))))
+
+
 @dataclass(frozen=True)
 class WorldConfig:
     """Parameters of the seeded random world generator (REFERENCE §2 for `paper`)."""

@@ -4,7 +4,8 @@
 backend, odometry, evaluator, supervisor, fault monitor) with its parameters, and changes only what
 ties it to one physical robot: the serial ports point at the fakes' pty links in the run folder, the
 router takes a free loopback port, odometry starts at the scenario's start with its goal (so odom =
-world, as in `locus sim`), and a `fake_turtlebot` node — plant, fake OpenCR, fake LDS — joins it.
+world, as in `locus sim`), and a `fake_turtlebot` node — plant, fake OpenCR, fake LDS — joins it
+(on the router's host when the graph is split across hosts).
 """
 from __future__ import annotations
 
@@ -39,14 +40,14 @@ def rehearsal_graph(graph: GraphConfig, scenario: str, device_dir: Path, lidar_m
         elif module == "nodes.odometry":
             params["initial_pose"] = list(sc.start)
             params["goal"] = list(sc.goal)
-        nodes[name] = NodeSpec(spec.module, spec.required, params)
+        nodes[name] = NodeSpec(spec.module, spec.required, params, spec.host)
     if len(models) != 1:
         raise ConfigError(f"nodes: a rehearsal needs exactly one {LIDAR_MODULE} node, found {len(models)}")
     if not any(s.params.get("port") == opencr_link for s in nodes.values()):
         raise ConfigError("nodes.motor_bridge.params.backend: a rehearsal needs a motor_bridge with backend opencr")
-    nodes[FAKE] = NodeSpec(f"nodes.{FAKE}", False, {
+    nodes[FAKE] = NodeSpec(f"nodes.{FAKE}", False, {  # the robot itself: on the host with the router
         "lidar_model": models.pop(), "lidar_link": lidar_link, "opencr_link": opencr_link,
-        "start_after": sorted(graph.nodes)})
+        "start_after": sorted(graph.nodes)}, graph.router_host or "")
     host = graph.bus.endpoint[4:].rsplit(":", 1)[0]
     bus = BusConfig(f"tcp/{'127.0.0.1' if host in ('0.0.0.0', '') else host}:0", graph.bus.router_config,
                     graph.bus.client_config)

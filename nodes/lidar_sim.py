@@ -16,8 +16,8 @@ from locus_runtime import messages as m
 from locus_runtime.config import ConfigError
 from locus_runtime.lidar import cast_ranges
 from locus_runtime.node import Node
+from locus_runtime.profiles import scan_period_steps
 from locus_runtime.world import Worlds, load_scenario
-from nodes.sim_world import scan_period_steps
 
 
 @dataclass(frozen=True)
@@ -40,7 +40,7 @@ class LidarSim(Node):
                      if k in ("scan_hz", "noise_std", "spurious_rate", "dropout_rate") and v is not None}
         self.lidar = dataclasses.replace(self.profile.lidar, **overrides)
         self.world = Worlds([load_scenario(self.graph.scenario)])
-        self.every = scan_period_steps(dataclasses.replace(self.profile, lidar=self.lidar))
+        self.every = scan_period_steps(self.lidar.scan_hz, self.profile.sim_dt)
         self.rng = np.random.default_rng(self.params.seed)
         self.noisy = self.lidar.noise_std > 0 or self.lidar.spurious_rate > 0 or self.lidar.dropout_rate > 0
         self.pub = self.publisher("scan")

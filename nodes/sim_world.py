@@ -19,6 +19,7 @@ from locus_runtime import messages as m
 from locus_runtime.config import ConfigError
 from locus_runtime.node import Node
 from locus_runtime.plant import Plant
+from locus_runtime.profiles import scan_period_steps
 from locus_runtime.world import load_scenario
 
 
@@ -32,11 +33,6 @@ class Params:
     ticks_per_rev: int = 4096
     imu_yaw_noise_std: float = 0.0
     seed: int = 0
-
-
-def scan_period_steps(profile) -> int:
-    """Plant steps between lidar scans (the lidar_sim node uses the same count)."""
-    return max(1, int(round(1.0 / (profile.lidar.scan_hz * profile.sim_dt))))
 
 
 class SimWorld(Node):
@@ -100,7 +96,7 @@ class SimWorld(Node):
         if not self.wait_for_nodes(self.params.start_after, self.params.start_timeout_s):
             return
         dt, speed = self.profile.sim_dt, self.graph.speed
-        scan_every = scan_period_steps(self.profile)
+        scan_every = scan_period_steps(self.profile.lidar.scan_hz, self.profile.sim_dt)
         self.lockstep_misses = 0
         self.log("clock_start", speed=speed, lockstep=self.params.lockstep, scenario=self.scenario.name)
         wall0 = time.monotonic()

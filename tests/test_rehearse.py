@@ -3,10 +3,13 @@ import json
 import os
 import subprocess
 import sys
+import time
 
 import pytest
 
+from locus_runtime.bus import Bus
 from locus_runtime.config import ConfigError
+from locus_runtime.launcher import Launcher
 from locus_runtime.node import load_graph, validate_graph
 from locus_runtime.rehearsal import FAKE, rehearsal_graph
 
@@ -73,3 +76,33 @@ def test_waffle_pi_rehearsal_with_an_lds02_reaches_the_goal(tmp_path):
     proc, outcome = _rehearse(tmp_path, "--profile", "turtlebot3_waffle_pi", "--lidar", "lds02")
     assert proc.returncode == 0 and outcome["reached"] and not outcome["collided"], proc.stderr[-3000:]
     assert outcome["profile"] == "turtlebot3_waffle_pi"
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+def test_split_burger_graph_rehearses_on_loopback_with_two_launchers(tmp_path):
+    """configs/turtlebot3_burger_split.yaml as shipped: the robot's launcher (router, lidar, bridge,
+    odometry, fault monitor, and the fake robot) and the laptop's (evaluator, supervisor) drive to the goal."""
+    g = rehearsal_graph(load_graph("turtlebot3_burger_split"), "tb3_room", tmp_path / "dev")
+    assert g.nodes[FAKE].host == "robot"
+    robot = Launcher(g, run_dir=tmp_path / "robot", host="robot", sink=lambda line: None)
+    robot.start()
+    laptop = None
+    try:
+        laptop = Launcher(g, run_dir=tmp_path / "laptop", host="laptop", endpoint=robot.endpoint,
+                          sink=lambda line: None)
+        laptop.start()
+        assert {p.name for p in robot.procs} == {"router", "lidar", "motor_bridge", "odometry", "fault_monitor", FAKE}
+        assert {p.name for p in laptop.procs} == {"certificate_evaluator", "supervisor"}
+        status = []
+        with Bus(g.robot, robot.endpoint) as bus:
+            bus.subscribe("sim_status", lambda raw: status.append(raw.decode()))
+            deadline = time.monotonic() + 150
+            while time.monotonic() < deadline and not (status and (status[-1].reached or status[-1].collided)):
+                assert not robot.dead() and not laptop.dead(), "\n".join([*robot.lines, *laptop.lines][-40:])
+                time.sleep(0.1)
+        assert status and status[-1].reached and not status[-1].collided, (status[-1:], list(robot.lines)[-20:])
+    finally:
+        if laptop is not None:
+            laptop.stop()
+        robot.stop()

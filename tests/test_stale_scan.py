@@ -21,7 +21,8 @@ from locus_runtime.bus import Bus
 from locus_runtime.certificates import default_checkpoint, load_checkpoint
 from locus_runtime.cli import app
 from locus_runtime.dynamics import arc_motion, compose, reexpress_points, relative_motion
-from locus_runtime.evaluation import run_episodes, scan_period_steps
+from locus_runtime.evaluation import run_episodes
+from locus_runtime.profiles import scan_period_steps
 from locus_runtime.lidar import cast_ranges, ranges_to_points, scan_points
 from locus_runtime.lookahead import CandidateEvaluator, candidate_motions, inverse_transform
 from locus_runtime.policy import LocusPolicy
