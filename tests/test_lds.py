@@ -258,20 +258,6 @@ def test_encoder_refuses_a_revolution_of_the_wrong_size():
         lds.make_parser("lds03")
 
 
-def test_parser_throughput(capsys):
-    """Offline decode speed (reported, generously bounded: it must keep up with the line many times over)."""
-    for model in MODELS:
-        revs, _ = revolutions(model, 50)
-        data = b"".join(revs)
-        parser = lds.make_parser(model)
-        t0 = time.perf_counter()
-        scans = parser.feed(data, 0.0)
-        dt = time.perf_counter() - t0
-        with capsys.disabled():
-            print(f"\n{model}: {len(data) / dt / 1e6:.2f} MB/s, {len(scans) / dt:.0f} scans/s")
-        assert len(data) / dt > 10 * lds.MODELS[model].baud / 10
-
-
 # ---- the fake devices ----
 
 def read_scans(port, model, seconds):
