@@ -311,6 +311,15 @@ def clock(t: float):
     return msg_class("rosgraph_msgs/msg/Clock")(clock=time_msg(t))
 
 
+FAULT_ERROR = 2  # locus_msgs/Fault.ERROR
+
+
+def fault(t: float, source: str, code: str, message: str, active: bool, severity: int = FAULT_ERROR):
+    """locus_msgs/Fault raised (`active`) or cleared by `source`: drivers and the fault monitor alike."""
+    return msg_class("locus_msgs/msg/Fault")(header=header(t), severity=severity, source=source, code=code,
+                                             message=message, active=active)
+
+
 def make(typename: str, t: float, frame_id: str = "", **fields):
     """A LOCUS message with a header at time t; array fields accept lists."""
     cls = msg_class(typename)

@@ -15,8 +15,6 @@ from locus_runtime.bus import TOPICS
 from locus_runtime.config import ConfigError
 from locus_runtime.node import Node
 
-ERROR = 2
-
 
 @dataclass(frozen=True)
 class Params:
@@ -103,8 +101,7 @@ class FaultMonitor(Node):
 
     def publish_fault(self, now: float, code: str, message: str, active: bool) -> None:
         self.log("fault" if active else "fault_cleared", level="error" if active else "info", code=code, message=message)
-        self.pub_fault.put(m.make("locus_msgs/msg/Fault", now, "", severity=ERROR, source=self.name, code=code,
-                                  message=message, active=active))
+        self.pub_fault.put(m.fault(now, self.name, code, message, active))
 
 
 NODE = FaultMonitor

@@ -25,8 +25,6 @@ from locus_runtime import messages as m
 from locus_runtime.config import ConfigError
 from locus_runtime.node import Node
 
-ERROR = 2  # locus_msgs/Fault severity
-
 
 @dataclass(frozen=True)
 class Params:
@@ -151,8 +149,7 @@ class LdsDriver(Node):
         self.faults.clear()
 
     def put_fault(self, code: str, message: str, active: bool) -> None:
-        self.pub_fault.put(m.make("locus_msgs/msg/Fault", self.clock.now(), "", severity=ERROR, source=self.name,
-                                  code=code, message=message, active=active))
+        self.pub_fault.put(m.fault(self.clock.now(), self.name, code, message, active))
 
     def teardown(self) -> None:
         if not hasattr(self, "reader"):  # setup failed

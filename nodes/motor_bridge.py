@@ -7,25 +7,19 @@ the stamp of the scan it derives from and that scan's age — the end of the lat
 
 Backends:
 - `sim`: wheel_cmd is what sim_world integrates.
-- `opencr`: the TurtleBot 3's OpenCR board (DYNAMIXEL Protocol 2.0 through the official dynamixel-sdk,
-  `locus_runtime.opencr` has the control table). One worker thread owns the port, so serial I/O never
-  holds up the cmd_vel handler: it enables torque on connect, writes an incrementing heartbeat byte
-  every `heartbeat_s` (the firmware zeroes the wheels after 0.5 s without one), writes cmd_velocity
-  (× 100) when it changes and with every heartbeat, and reads position / velocity / IMU / battery in
-  one block at `read_hz` for `wheel_state`, `imu` and `battery`. A timeout is retried and counted; a
-  lost port (USB unplugged) or repeated timeouts raise a Fault on `faults` and the worker reconnects
-  with backoff. Every (re)connect starts from zero: a command held from before it never reaches
-  the wheels, only a fresh cmd_vel does; and if the node stops refreshing the command (a stuck main
-  thread), the worker writes zero itself. On exit it writes zero, then turns torque off.
+- `opencr`: the TurtleBot 3's OpenCR board (DYNAMIXEL Protocol 2.0 through the official dynamixel-sdk),
+  driven by `locus_runtime.opencr_link.OpenCRBackend`, a worker thread that owns the port (heartbeat,
+  cmd_velocity, state reads, reconnects), so serial I/O never holds up the cmd_vel handler. This node
+  publishes its readings as `wheel_state`, `imu` and `battery` and its link losses as Faults.
+  Every (re)connect starts from zero: a command held from before it never reaches the wheels, only
+  a fresh cmd_vel does. On exit it writes zero, then turns torque off.
 """
 from __future__ import annotations
 
 import math
-import threading
 import time
-from collections import deque
 from dataclasses import dataclass
-from typing import Callable, Literal, Protocol
+from typing import Literal, Protocol
 
 import numpy as np
 
@@ -34,6 +28,7 @@ from locus_runtime import opencr as oc
 from locus_runtime.config import ConfigError
 from locus_runtime.dynamics import wheel_speeds
 from locus_runtime.node import Node
+from locus_runtime.opencr_link import OpenCRBackend
 
 SERIAL_FAULT = "motor/serial_error"
 
@@ -92,174 +87,6 @@ class SimBackend:
 
     def close(self) -> None:
         pass
-
-
-def next_slot(due: float, period: float, now: float) -> float:
-    """The next time on a fixed schedule: a late slot is caught up (the rate holds), one over a period late skipped."""
-    due += period
-    return now if due < now - period else due
-
-
-class LinkError(Exception):
-    """The port is gone or the board stopped answering."""
-
-
-class OpenCRBackend:
-    """The OpenCR through dynamixel-sdk, owned by one worker thread (see the module docstring)."""
-
-    def __init__(self, params: Params, profile, hold_s: float, clock: Callable[[], float], log: Callable[..., None]):
-        import dynamixel_sdk  # noqa: PLC0415 - only the opencr backend needs them
-        import serial  # noqa: PLC0415
-
-        self.sdk = dynamixel_sdk
-        self.io_errors = (OSError, ValueError, serial.SerialException)
-        self.packets = dynamixel_sdk.PacketHandler(2.0)
-        self.p, self.profile, self.hold_s = params, profile, hold_s
-        self.clock, self.log = clock, log
-        # handed to the node's thread, which publishes them: the worker never waits on Zenoh or serialisation
-        self.readings: deque[tuple[float, oc.OpenCRState]] = deque(maxlen=100)
-        self.link_events: deque[tuple[float, bool, str]] = deque(maxlen=100)  # (t, ok, message)
-        self.epoch = 0
-        self.stats = {"connects": 0, "reads": 0, "writes": 0, "timeouts": 0, "device_errors": 0, "link_losses": 0}
-        self.port = None
-        self._target = (oc.ZERO_CMD, 0, -math.inf)  # (cmd block, epoch, monotonic time of send)
-        self._lock = threading.Lock()
-        self._wake = threading.Event()
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="opencr", daemon=True)
-        self._thread.start()
-
-    def send(self, v: float, omega: float, epoch: int) -> None:
-        data = oc.cmd_velocity(v, omega, self.profile).data
-        with self._lock:
-            changed = data != self._target[0] or epoch != self._target[1]
-            self._target = (data, epoch, time.monotonic())
-        if changed:
-            self._wake.set()
-
-    def close(self) -> None:
-        self._stop.set()
-        self._wake.set()
-        self._thread.join(timeout=5.0)
-
-    # ---- worker ----
-
-    def _run(self) -> None:
-        delay, reported = self.p.reconnect_min_s, False
-        while not self._stop.is_set():
-            try:
-                self._connect()
-            except LinkError as exc:
-                self._drop()
-                if not reported:
-                    self._link(False, f"cannot open {self.p.port}: {exc}")
-                    reported = True
-                self._stop.wait(delay)
-                delay = min(2 * delay, self.p.reconnect_max_s)
-                continue
-            if reported:
-                self._link(True, f"{self.p.port} reconnected")
-            delay, reported = self.p.reconnect_min_s, False
-            try:
-                self._serve()
-            except Exception as exc:  # noqa: BLE001 - a lost link, or a bug: either way report and reconnect
-                self.stats["link_losses"] += 1
-                self._drop()
-                reason = str(exc) if isinstance(exc, LinkError) else f"{type(exc).__name__}: {exc}"
-                self._link(False, f"{self.p.port}: {reason}")
-                reported = True
-        if self.port is not None:
-            try:  # stop the wheels, then let them go
-                self._write(oc.CMD_VELOCITY, oc.ZERO_CMD)
-                self._write(oc.TORQUE_ENABLE, b"\x00")
-            except LinkError as exc:
-                self.log("shutdown_write_failed", level="error", reason=str(exc))
-            self._drop()
-
-    def _link(self, ok: bool, message: str) -> None:
-        self.log("serial_recovered" if ok else "serial_error", level="info" if ok else "error", message=message)
-        self.link_events.append((self.clock(), ok, message))
-
-    def _connect(self) -> None:
-        self.port = self.sdk.PortHandler(self.p.port)
-        try:
-            if not self.port.setBaudRate(self.p.baud):
-                raise LinkError(f"baud rate {self.p.baud} not supported")
-        except self.io_errors as exc:
-            raise LinkError(str(exc)) from exc
-        self._txn(self.packets.ping, self.port, self.p.device_id)
-        self.heartbeat = (self._read(oc.HEARTBEAT, 1)[0] + 1) % 256  # differ from what the board last saw
-        self._write(oc.CMD_VELOCITY, oc.ZERO_CMD)
-        self._write(oc.TORQUE_ENABLE, b"\x01")
-        self.written = oc.ZERO_CMD
-        self.stats["connects"] += 1
-        with self._lock:
-            self.epoch += 1
-        self.log("opencr_connected", port=self.p.port, epoch=self.epoch)
-
-    def _drop(self) -> None:
-        if self.port is not None and self.port.ser is not None:
-            try:
-                self.port.closePort()
-            except self.io_errors:
-                pass
-        self.port = None
-
-    def _serve(self) -> None:
-        """Heartbeat (then the command) every heartbeat_s, the command as soon as it changes, state at read_hz."""
-        read_period = 1.0 / self.p.read_hz
-        next_beat = next_read = time.monotonic()
-        while not self._stop.is_set():
-            now = time.monotonic()
-            with self._lock:
-                data, epoch, sent_t = self._target
-            if epoch != self.epoch or now - sent_t > self.hold_s:  # pre-reconnect, or the node stopped sending
-                data = oc.ZERO_CMD
-            beat = now >= next_beat
-            if beat:
-                self._write(oc.HEARTBEAT, bytes([self.heartbeat]))
-                self.heartbeat = (self.heartbeat + 1) % 256
-                next_beat = next_slot(next_beat, self.p.heartbeat_s, now)
-            if beat or data != self.written:  # re-sent with each beat: the firmware forgets it after a timeout
-                self._write(oc.CMD_VELOCITY, data)
-                self.written = data
-            if now >= next_read:
-                self.readings.append((self.clock(), oc.unpack_state(self._read(oc.STATE_ADDR, oc.STATE_SIZE))))
-                next_read = next_slot(next_read, read_period, now)
-            self._wake.wait(max(0.0, min(next_beat, next_read) - time.monotonic()))
-            self._wake.clear()
-
-    def _read(self, addr: int, length: int) -> bytes:
-        data = self._txn(self.packets.readTxRx, self.port, self.p.device_id, addr, length, expect=length)
-        self.stats["reads"] += 1
-        return bytes(data)
-
-    def _write(self, addr: int, data: bytes) -> None:
-        self._txn(self.packets.writeTxRx, self.port, self.p.device_id, addr, len(data), list(data))
-        self.stats["writes"] += 1
-
-    def _txn(self, fn, *args, expect: int | None = None):
-        """One SDK transaction; a timeout or a corrupt reply is retried `retries` times and counted.
-
-        Status packets carry no sequence number: the late reply to a timed-out request can be taken for the
-        next one's. A read answered with the wrong number of bytes is such a mix-up, and retried too.
-        """
-        sdk = self.sdk
-        for _ in range(self.p.retries + 1):
-            try:
-                out = fn(*args)
-            except self.io_errors as exc:
-                raise LinkError(f"{type(exc).__name__}: {exc}") from exc
-            *value, result, error = out  # ping/read: (value, result, error); write: (result, error)
-            if result == sdk.COMM_SUCCESS and (expect is None or len(value[0]) == expect):
-                if error:
-                    self.stats["device_errors"] += 1
-                    self.log("opencr_status_error", level="warn", error=self.packets.getRxPacketError(error))
-                return value[0] if value else None
-            if result not in (sdk.COMM_SUCCESS, sdk.COMM_RX_TIMEOUT, sdk.COMM_RX_CORRUPT):
-                raise LinkError(self.packets.getTxRxResult(result))
-            self.stats["timeouts"] += 1
-        raise LinkError(f"no valid answer from ID {self.p.device_id} after {self.p.retries + 1} tries")
 
 
 class MotorBridge(Node):
@@ -363,8 +190,7 @@ class MotorBridge(Node):
                                                       present=state.battery_voltage > oc.BATTERY_PRESENT_V))
 
     def publish_fault(self, t: float, ok: bool, message: str) -> None:
-        self.pub_fault.put(m.make("locus_msgs/msg/Fault", t, "", severity=2, source=self.name, code=SERIAL_FAULT,
-                                  message=message, active=not ok))
+        self.pub_fault.put(m.fault(t, self.name, SERIAL_FAULT, message, not ok))
 
     def teardown(self) -> None:
         if hasattr(self, "backend"):
