@@ -12,7 +12,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from locus_runtime.config import ConfigError
-from locus_runtime.node import BusConfig, GraphConfig, NodeSpec
+from locus_runtime.node import BusConfig, GraphConfig, NodeSpec, local_endpoint
 from locus_runtime.world import load_scenario
 
 FAKE = "fake_turtlebot"
@@ -48,7 +48,6 @@ def rehearsal_graph(graph: GraphConfig, scenario: str, device_dir: Path, lidar_m
     nodes[FAKE] = NodeSpec(f"nodes.{FAKE}", False, {  # the robot itself: on the host with the router
         "lidar_model": models.pop(), "lidar_link": lidar_link, "opencr_link": opencr_link,
         "start_after": sorted(graph.nodes)}, graph.router_host or "")
-    host = graph.bus.endpoint[4:].rsplit(":", 1)[0]
-    bus = BusConfig(f"tcp/{'127.0.0.1' if host in ('0.0.0.0', '') else host}:0", graph.bus.router_config,
-                    graph.bus.client_config)
+    loopback = local_endpoint(graph.bus.endpoint).rsplit(":", 1)[0]  # tcp/0.0.0.0:7447 → tcp/127.0.0.1
+    bus = BusConfig(f"{loopback}:0", graph.bus.router_config, graph.bus.client_config)
     return graph.replace(nodes=nodes, scenario=scenario, bus=bus, checkpoint=checkpoint or graph.checkpoint)

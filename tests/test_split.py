@@ -29,7 +29,7 @@ import yaml
 from locus_runtime.bus import Bus
 from locus_runtime.config import ConfigError, to_dict
 from locus_runtime.launcher import Launcher, free_port
-from locus_runtime.node import BusConfig, graph_from_dict, graph_to_yaml, load_graph, node_class, validate_graph
+from locus_runtime.node import BusConfig, graph_from_dict, graph_to_yaml, load_graph, validate_graph
 
 REPO = Path(__file__).resolve().parent.parent
 STOP_WITHIN_MS = 300.0  # the issue: zero within 300 ms of losing the laptop

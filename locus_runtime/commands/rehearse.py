@@ -37,13 +37,13 @@ def rehearse(
     if lidar not in (None, "lds01", "lds02"):
         raise typer.BadParameter(f"--lidar must be lds01 or lds02, got {lidar!r}")
     hardware = load_graph(graph or profile)
-    if hardware.profile != load_profile(profile).name:
+    prof = load_profile(profile)
+    if hardware.profile != prof.name:
         raise ConfigError(f"graph {graph}: profile {hardware.profile!r} is not {profile!r}")
     sc = load_scenario(scenario)
     run_dir = (out or Path("runs") / "rehearse" / f"{profile}-{sc.name}-{time.strftime('%Y%m%d-%H%M%S')}").resolve()
     g = rehearsal_graph(hardware, scenario, run_dir / "dev", lidar,
                         str(checkpoint.resolve()) if checkpoint else None)
-    prof = load_profile(g.profile)
     ckpt = resolve_checkpoint(g, prof)
     run_episode(g, prof, sc, timeout or prof.episode_s, run_dir, checkpoint=ckpt, headless=headless,
                 verbose=verbose, record=record, json_path=json_path, png=png, command="locus rehearse")
