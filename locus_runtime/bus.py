@@ -2,7 +2,9 @@
 
 Topology: one router (`configs/zenoh/router.json5`) that the launcher starts, every node a client
 (`client.json5`), explicit tcp endpoint, multicast scouting off. Keys are `locus/<robot>/<topic>`;
-node liveliness tokens are `locus/<robot>/@node/<name>`. A payload's Zenoh encoding is
+node liveliness tokens are `locus/<robot>/@node/<name>`, and `locus/<robot>/@zid/<name>/<zid>` names
+the session a node runs in (a publisher with `identify=True` stamps its samples with that zid as
+Zenoh source info: a claim the publisher makes, not authentication). A payload's Zenoh encoding is
 `application/cdr;<ros type>`, so subscribers can decode without a topic → type table.
 
 Pitfalls handled here: sessions are closed by `Bus.close()` (also from `with Bus(...)`);
@@ -27,7 +29,9 @@ from locus_runtime.config import find_config
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 ENDPOINT_ENV = "LOCUS_ZENOH_ENDPOINT"
+OVERRIDES_ENV = "LOCUS_ZENOH_OVERRIDES"  # a JSON file {config path: value} applied to every session (security.py)
 NODE_PREFIX = "@node"
+IDENTITY_PREFIX = "@zid"  # locus/<robot>/@zid/<node>/<session zid>: which session a node runs in
 
 # Every topic of a robot, its message type and who publishes it (docs/runtime.md has the table).
 TOPICS: dict[str, str] = {
@@ -40,6 +44,8 @@ TOPICS: dict[str, str] = {
     "mode": "locus_msgs/msg/ModeState",
     "faults": "locus_msgs/msg/Fault",
     "estop": "locus_msgs/msg/EStop",
+    "estop_request": "locus_msgs/msg/EStopRequest",
+    "estop_state": "locus_msgs/msg/EStopState",
     "wheel_cmd": "locus_msgs/msg/WheelCommand",
     "wheel_state": "locus_msgs/msg/WheelState",
     "imu": "sensor_msgs/msg/Imu",
@@ -58,19 +64,26 @@ def node_key(robot: str, node: str) -> str:
     return f"locus/{robot}/{NODE_PREFIX}/{node}"
 
 
+def identity_key(robot: str, node: str, zid: str) -> str:
+    return f"locus/{robot}/{IDENTITY_PREFIX}/{node}/{zid}"
+
+
 def default_endpoint() -> str:
     return os.environ.get(ENDPOINT_ENV, DEFAULT_ENDPOINT)
 
 
 def zenoh_config(mode: str, endpoint: str, config_file: str | Path | None = None, overrides: dict | None = None):
     """zenoh.Config from the JSON5 file for `mode` with the endpoint set (listen for a router);
-    `overrides` maps config paths (e.g. `qos/network`) to values."""
+    `overrides` maps config paths (e.g. `qos/network`) to values; those of the $LOCUS_ZENOH_OVERRIDES
+    file (a node's TLS identity, the router's access control) come first."""
     import zenoh  # noqa: PLC0415
 
     path = Path(config_file) if config_file else find_config(f"zenoh/{mode}.json5")
     conf = zenoh.Config.from_file(str(path))
     conf.insert_json5("listen/endpoints" if mode == "router" else "connect/endpoints", json.dumps([endpoint]))
-    for key, value in (overrides or {}).items():
+    env_file = os.environ.get(OVERRIDES_ENV)
+    env_overrides = json.loads(Path(env_file).read_text()) if env_file else {}
+    for key, value in {**env_overrides, **(overrides or {})}.items():
         conf.insert_json5(key, json.dumps(value))
     return conf
 
@@ -94,6 +107,7 @@ class RawSample:
     payload: bytes
     origin_ns: int | None  # monotonic publish time of the originating sensor data, if carried
     recv_ns: int  # time.monotonic_ns() at reception
+    source_zid: str | None = None  # the session id the publisher claims (Publisher(identify=True)); unverified
 
     def decode(self, expected: str | None = None) -> Any:
         """Decode as the sample's own type; a mismatch with `expected` is a DecodeError."""
@@ -106,19 +120,21 @@ class RawSample:
 
 
 def _raw(sample) -> RawSample:
-    att = sample.attachment
+    att, info = sample.attachment, sample.source_info
     return RawSample(key=str(sample.key_expr), typename=messages.typename_from_encoding(str(sample.encoding)),
                      payload=sample.payload.to_bytes(), origin_ns=decode_origin(att.to_bytes() if att else None),
-                     recv_ns=time.monotonic_ns())
+                     recv_ns=time.monotonic_ns(),
+                     source_zid=str(info.source_id.zid) if info is not None and info.source_id is not None else None)
 
 
 class Publisher:
     """Typed publisher of one topic: `put(msg)` encodes and publishes with the type in the encoding."""
 
-    def __init__(self, zpub, typename: str):
+    def __init__(self, zpub, typename: str, source_info=None):
         self._pub = zpub
         self.typename = typename
         self.sent = 0
+        self._source_info = source_info  # zenoh.SourceInfo class when every put names this publisher
 
     def put(self, msg: Any, origin_ns: int | None = None) -> None:
         if msg.__msgtype__ != self.typename:
@@ -127,7 +143,8 @@ class Publisher:
 
     def put_bytes(self, payload: bytes, origin_ns: int | None = None) -> None:
         """Publish an already encoded payload (tests use this to inject malformed data)."""
-        self._pub.put(payload, attachment=encode_origin(origin_ns))
+        info = None if self._source_info is None else self._source_info(self._pub.id, self.sent)
+        self._pub.put(payload, attachment=encode_origin(origin_ns), source_info=info)
         self.sent += 1
 
     @property
@@ -172,9 +189,10 @@ class Bus:
         return topic_key(self.robot, topic)
 
     def publisher(self, topic: str, typename: str | None = None, *, block: bool = False,
-                  express: bool = True) -> Publisher:
+                  express: bool = True, identify: bool = False) -> Publisher:
         """Publisher for `topic` (type from TOPICS unless given). `block`: never drop under congestion;
-        `express` (default): send at once instead of batching (batching adds up to 1 ms per hop)."""
+        `express` (default): send at once instead of batching (batching adds up to 1 ms per hop);
+        `identify`: every sample carries Zenoh source info (this session's zid), see RawSample.source_zid."""
         z = self._zenoh
         typename = typename or TOPICS[topic]
         pub = self.session.declare_publisher(
@@ -182,7 +200,7 @@ class Bus:
             congestion_control=z.CongestionControl.BLOCK if block else z.CongestionControl.DROP,
             express=express)
         self._entities.append(pub)
-        return Publisher(pub, typename)
+        return Publisher(pub, typename, z.SourceInfo if identify else None)
 
     def subscribe(self, topic: str, callback: Callable[[RawSample], None]) -> Any:
         """Subscribe to one topic of this robot; `callback` runs on a Zenoh thread."""
@@ -198,7 +216,27 @@ class Bus:
         """Liveliness token `locus/<robot>/@node/<name>`: alive as long as this session."""
         token = self.session.liveliness().declare_token(node_key(self.robot, name))
         self._entities.append(token)
+        self._entities.append(self.session.liveliness().declare_token(identity_key(self.robot, name, self.zid)))
         return token
+
+    @property
+    def zid(self) -> str:
+        return str(self.session.zid())
+
+    def watch_identity(self, node: str, callback: Callable[[str, bool], None]) -> Any:
+        """callback(zid, alive) for every session that declares itself as `node` (see declare_node)."""
+        z = self._zenoh
+        prefix = identity_key(self.robot, node, "")
+
+        def on_sample(sample):
+            key = str(sample.key_expr)
+            if key.startswith(prefix):
+                callback(key[len(prefix):], sample.kind == z.SampleKind.PUT)
+
+        sub = self.session.liveliness().declare_subscriber(identity_key(self.robot, node, "*"), on_sample,
+                                                           history=True)
+        self._entities.append(sub)
+        return sub
 
     def watch_nodes(self, callback: Callable[[str, bool], None]) -> Any:
         """callback(node, alive) for every node token appearing / vanishing (existing ones included)."""

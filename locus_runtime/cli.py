@@ -5,14 +5,14 @@ Heavy imports (torch, zenoh, cvxpy) happen inside commands so `locus --help` sta
 import typer
 
 from locus_runtime.config import ConfigError
-from locus_runtime.commands import baselines, bench, evaluate, lidar, record, rehearse, runtime, train
+from locus_runtime.commands import baselines, bench, certs, estop, evaluate, lidar, record, rehearse, runtime, train
 
 app = typer.Typer(
     help="LOCUS: certified-safe learned lidar navigation — train, verify, evaluate, run.",
     no_args_is_help=True,
     pretty_exceptions_show_locals=False,
 )
-for group in (evaluate, baselines, train, bench, runtime, rehearse, record, lidar):
+for group in (evaluate, baselines, train, bench, runtime, rehearse, record, lidar, certs, estop):
     app.add_typer(group.app)
 
 

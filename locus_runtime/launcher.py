@@ -35,6 +35,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
+from locus_runtime import security
+from locus_runtime.bus import OVERRIDES_ENV
 from locus_runtime.config import ConfigError
 from locus_runtime.node import (PARENT_ENV, BusConfig, GraphConfig, absolute_paths, check_endpoint, graph_to_yaml,
                                 validate_graph)
@@ -57,11 +59,11 @@ def free_port(host: str = "127.0.0.1") -> int:
 
 
 def resolve_endpoint(endpoint: str) -> str:
-    """tcp/host:0 → tcp/host:<a free port>."""
+    """tcp/host:0 → tcp/host:<a free port> (tls/ likewise)."""
     host, port = endpoint[4:].rsplit(":", 1)
     if int(port) == 0:
         port = str(free_port(host))
-    return f"tcp/{host}:{port}"
+    return f"{endpoint[:4]}{host}:{port}"
 
 
 def wait_port(endpoint: str, timeout: float) -> bool:
@@ -123,10 +125,16 @@ class Launcher:
 
     def __init__(self, graph: GraphConfig, sink: Callable[[str], None] | None = None, run_dir: str | Path | None = None,
                  python: str = sys.executable, record: str | Path | None = None, host: str | None = None,
-                 endpoint: str | None = None):
+                 endpoint: str | None = None, secure: str | Path | None = None):
         """`host`: run only that host's nodes, and the router only if that host runs it (None: the whole
-        graph here). `endpoint`: where a host without the router reaches it (default hosts.<host>.connect)."""
+        graph here). `endpoint`: where a host without the router reaches it (default hosts.<host>.connect).
+        `secure`: a `locus certs init` folder: mTLS on tls/ endpoints, each process its own identity, and
+        the router enforces the graph's access control (locus_runtime/security.py)."""
         graph.check_host(host)
+        self.secure = Path(secure).resolve() if secure else None
+        if self.secure is not None:
+            graph = security.secure_graph(graph, self.secure, host)
+            endpoint = security.tls_endpoint(endpoint) if endpoint else None
         validate_graph(graph, host)
         graph = absolute_paths(graph)  # the nodes run in the user's cwd too, but read the one resolved file
         self.host = host
@@ -159,6 +167,8 @@ class Launcher:
 
     def _spawn(self, name: str, args: list[str]) -> Proc:
         env = dict(os.environ, **{PARENT_ENV: str(os.getpid()), "PYTHONUNBUFFERED": "1"})
+        if self.secure is not None:  # this process's identity (the router's also carries the access rules)
+            env[OVERRIDES_ENV] = str(security.overrides_file(self.secure, name, self.graph, self.run_dir))
         if not _installed():  # a checkout run without install; site-packages on PYTHONPATH would shadow the stdlib
             env["PYTHONPATH"] = os.pathsep.join([str(REPO_ROOT), *filter(None, env.get("PYTHONPATH", "").split(os.pathsep))])
         popen = subprocess.Popen([self.python, *args], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env,

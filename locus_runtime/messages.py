@@ -75,6 +75,26 @@ std_msgs/Header header
 bool engaged
 string reason
 """,
+    # `locus estop [clear]` → the fault monitor: raise (engage) or clear the latched e-stop.
+    "locus_msgs/msg/EStopRequest": """\
+std_msgs/Header header
+uint32 id
+bool engage
+string requester
+string reason
+""",
+    # The fault monitor's view of the e-stop, for operators (`locus nodes`, `locus estop`) and recordings;
+    # last_request_* answers the latest EStopRequest.
+    "locus_msgs/msg/EStopState": """\
+std_msgs/Header header
+bool engaged
+bool latched
+string reason
+string[] causes
+uint32 last_request_id
+bool last_request_accepted
+string last_request_message
+""",
     # Encoder readings (simulated or from the OpenCR): positions in ticks and rad, speeds in rad/s.
     "locus_msgs/msg/WheelState": """\
 std_msgs/Header header
@@ -321,10 +341,10 @@ def fault(t: float, source: str, code: str, message: str, active: bool, severity
 
 
 def make(typename: str, t: float, frame_id: str = "", **fields):
-    """A LOCUS message with a header at time t; array fields accept lists."""
+    """A LOCUS message with a header at time t; numeric array fields accept lists (string[] stay lists)."""
     cls = msg_class(typename)
     for key, value in list(fields.items()):
-        if isinstance(value, (list, tuple, np.ndarray)):
+        if isinstance(value, (list, tuple, np.ndarray)) and not any(isinstance(v, str) for v in value):
             fields[key] = np.ascontiguousarray(value, dtype=np.float64)
     return cls(header=header(t, frame_id), **fields)
 

@@ -25,16 +25,16 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
-from locus_runtime import messages
+from locus_runtime import messages, validation
 from locus_runtime.bus import TOPICS, Bus, RawSample
 from locus_runtime.config import ConfigError, find_config, from_dict, load_yaml, to_dict
 
 
 def check_endpoint(endpoint: str, key: str) -> str:
-    """`tcp/<host>:<port>` or a ConfigError naming `key`."""
+    """`tcp/<host>:<port>` (or `tls/…`, `--secure`) or a ConfigError naming `key`."""
     host, _, port = endpoint[4:].rpartition(":")
-    if not endpoint.startswith("tcp/") or not host or not port.isdigit():
-        raise ConfigError(f"{key}: expected tcp/<host>:<port>, got {endpoint!r}")
+    if not endpoint.startswith(("tcp/", "tls/")) or not host or not port.isdigit():
+        raise ConfigError(f"{key}: expected tcp/<host>:<port> (or tls/<host>:<port>), got {endpoint!r}")
     return endpoint
 
 
@@ -42,7 +42,7 @@ def local_endpoint(listen: str) -> str:
     """Where a process on the router's own machine connects: a wildcard listen address → loopback."""
     host, port = listen[4:].rsplit(":", 1)
     host = {"0.0.0.0": "127.0.0.1", "[::]": "[::1]"}.get(host, host)
-    return f"tcp/{host}:{port}"
+    return f"{listen[:4]}{host}:{port}"
 
 
 @dataclass(frozen=True)
@@ -277,19 +277,49 @@ class Clock:
 
 
 class Counters:
-    """received / malformed / dropped per topic, for the shutdown log and tests."""
+    """received / malformed / dropped per topic, for the shutdown log and tests.
+
+    A malformed sample is also counted under `malformed.<reason>` (validation.Invalid's reasons,
+    `undecodable`, `wrong_type`, `rejected`), so a flood of one kind of garbage shows as such."""
 
     def __init__(self):
         self.data: dict[str, dict[str, int]] = defaultdict(lambda: {"received": 0, "malformed": 0, "dropped": 0})
         self.lock = threading.Lock()
 
-    def add(self, topic: str, what: str) -> None:
+    def add(self, topic: str, what: str, reason: str | None = None) -> None:
         with self.lock:
             self.data[topic][what] += 1
+            if reason is not None:
+                key = f"{what}.{reason}"
+                self.data[topic][key] = self.data[topic].get(key, 0) + 1
+
+    def reasons(self, topic: str, what: str = "malformed") -> dict[str, int]:
+        """{reason: count} of `topic`'s malformed (or other) samples."""
+        prefix = what + "."
+        with self.lock:
+            return {k[len(prefix):]: n for k, n in self.data.get(topic, {}).items() if k.startswith(prefix)}
 
     def snapshot(self) -> dict:
         with self.lock:
             return {k: dict(v) for k, v in self.data.items()}
+
+
+class BurstLog:
+    """Log a topic's malformed samples once per burst: the first one, then silence until the topic has
+    been clean for `quiet_s`; the next burst's first line says how many the previous one held."""
+
+    def __init__(self, quiet_s: float = 1.0):
+        self.quiet_s = quiet_s
+        self.bursts: dict[str, list] = {}  # topic → [last time, count in this burst]
+
+    def note(self, topic: str, now: float) -> int | None:
+        """None: suppress this one; else log it, with the previous burst's count (0 if none)."""
+        burst = self.bursts.get(topic)
+        if burst is not None and now - burst[0] <= self.quiet_s:
+            burst[0], burst[1] = now, burst[1] + 1
+            return None
+        self.bursts[topic] = [now, 1]
+        return 0 if burst is None else burst[1]
 
 
 @dataclass(frozen=True)
@@ -332,6 +362,8 @@ class Node:
         self.stop_event = threading.Event()
         self.counters = Counters()
         self.publishers: dict = {}  # topic → Publisher, for the `sent` counts in the shutdown log
+        self.inputs: dict[str, Callable[[RawSample], None]] = {}  # topic → its decode/validate/handle path
+        self.malformed_log = BurstLog()
         self.lock = threading.RLock()  # held by every handler and tick: nodes are single-threaded in effect
         endpoint = endpoint or graph.endpoint_for(graph.nodes[name].host or None)
         self.bus = Bus(graph.robot, endpoint, config_file=graph.bus.client_config)
@@ -350,32 +382,52 @@ class Node:
         self.publishers[topic] = pub
         return pub
 
-    def subscribe(self, topic: str, handler: Callable[[Any, RawSample], None], typename: str | None = None) -> None:
-        """Decode samples of `topic` and call handler(msg, raw) under the node lock.
+    def input_limits(self) -> validation.Limits:
+        """What `validation.check` needs to know about this node's valid input: the candidate grid's size,
+        and whether its clock is the graph's own (sim time: stamps far behind it are refused too)."""
+        return validation.Limits(n_candidates=len(self.profile.grid()), check_past=self.graph.use_sim_time)
 
-        A payload that does not decode, or that the handler rejects with ValueError, is counted as
-        malformed and logged; it never reaches or crashes the node.
+    def subscribe(self, topic: str, handler: Callable[[Any, RawSample], None], typename: str | None = None) -> None:
+        """Decode and validate samples of `topic`, then call handler(msg, raw) under the node lock.
+
+        A payload of another type, one that does not decode, one `validation.check` refuses (NaN,
+        wrong array sizes, absurd values, a stamp far from the node's clock) or one the handler
+        rejects with ValueError is dropped and counted as malformed with its reason, and logged
+        once per burst; it never reaches or crashes the node. `self.inputs[topic]` is this path.
         """
         typename = typename or TOPICS[topic]
+        limits = self.input_limits()
 
         def on_raw(raw: RawSample) -> None:
             if self.stop_event.is_set():
                 return
             self.counters.add(topic, "received")
+            reason = "undecodable"
             try:
+                if raw.typename is not None and raw.typename != typename:
+                    reason = "wrong_type"
                 msg = raw.decode(typename)
+                reason = "rejected"
+                validation.check(msg, limits, self.clock.now() if self.clock.started else None)
                 with self.lock:
                     handler(msg, raw)
             except (messages.DecodeError, ValueError) as exc:
-                self.counters.add(topic, "malformed")
-                self.log("malformed", level="warn", topic=topic, reason=str(exc)[:300])
+                self.malformed(topic, getattr(exc, "reason", reason), exc)
             except Exception as exc:  # noqa: BLE001 - a bad sample must never kill the node
                 if self.stop_event.is_set():  # publishing while the session closes: shutting down anyway
                     return
                 self.counters.add(topic, "dropped")
                 self.log("handler_error", level="error", topic=topic, reason=f"{type(exc).__name__}: {exc}"[:300])
 
+        self.inputs[topic] = on_raw
         self.bus.subscribe(topic, on_raw)
+
+    def malformed(self, topic: str, reason: str, exc: Exception) -> None:
+        self.counters.add(topic, "malformed", reason)
+        previous = self.malformed_log.note(topic, time.monotonic())
+        if previous is not None:
+            self.log("malformed", level="warn", topic=topic, reason=reason, detail=str(exc)[:300],
+                     previous_burst=previous, total=self.counters.snapshot()[topic]["malformed"])
 
     def wait_for_nodes(self, names, timeout_s: float, key: str = "start_after") -> bool:
         """Block until every node in `names` holds its liveliness token; False if stopped first.

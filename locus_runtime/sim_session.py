@@ -17,6 +17,7 @@ from typing import Callable
 
 import numpy as np
 
+from locus_runtime import security
 from locus_runtime.bus import Bus
 from locus_runtime.launcher import Launcher
 from locus_runtime.node import GraphConfig
@@ -110,16 +111,17 @@ def status_line(watch: _Watch) -> str:
 def run_sim(graph: GraphConfig, timeout_s: float, run_dir: str | Path, sink: Callable[[str], None] | None = None,
             on_status: Callable[[str], None] | None = None, startup_s: float = 60.0,
             status_every_s: float = 0.25, record: str | Path | None = None,
-            on_end: Callable[[str], None] | None = None) -> SimOutcome:
+            on_end: Callable[[str], None] | None = None, secure: str | Path | None = None) -> SimOutcome:
     """Launch `graph`, wait for goal / collision / `timeout_s` of sim time, stop every process.
 
     With `record`, the whole bus is recorded to that MCAP file (the launcher's recorder process).
     `on_end(reason)` is called once the outcome is decided, before the processes are stopped (whose
-    shutdown, e.g. the fault monitor seeing its peers leave, is then no news)."""
+    shutdown, e.g. the fault monitor seeing its peers leave, is then no news). `secure`: a `locus certs
+    init` folder (mTLS + access control); this watcher then connects as the read-only `observer`."""
     from locus_runtime.world import load_scenario  # noqa: PLC0415
 
     scenario = load_scenario(graph.scenario)
-    launcher = Launcher(graph, sink=sink, run_dir=run_dir, record=record)
+    launcher = Launcher(graph, sink=sink, run_dir=run_dir, record=record, secure=secure)
     watch = _Watch()
     wall0 = time.monotonic()
     end_reason = "stopped"
@@ -128,7 +130,8 @@ def run_sim(graph: GraphConfig, timeout_s: float, run_dir: str | Path, sink: Cal
     try:
         write_endpoint(graph.robot, launcher.endpoint)
         wall_limit = startup_s + timeout_s / graph.speed * 3 + 10
-        with Bus(graph.robot, launcher.endpoint) as bus:
+        identity = security.client_overrides(secure, security.OBSERVER) if secure else None
+        with Bus(graph.robot, launcher.endpoint, overrides=identity) as bus:
             bus.subscribe("sim_status", watch.on_status)
             bus.subscribe("mode", watch.on_mode)
             next_print = 0.0

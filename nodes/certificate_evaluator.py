@@ -88,9 +88,7 @@ class CertificateEvaluator(Node):
         self.log("checkpoint", path=str(path), profile=self.meta.get("profile"))
 
     def on_scan(self, msg, raw) -> None:
-        ranges = m.scan_ranges(msg, self.profile.lidar)
-        if np.isnan(ranges).any():
-            raise ValueError("NaN range in scan")
+        ranges = m.scan_ranges(msg, self.profile.lidar)  # Node.subscribe validated it (no NaN, sizes agree)
         self.points = ranges_to_points(ranges, self.profile.lidar)
         self.scan_t = m.stamp_seconds(msg.header.stamp)
         self.scan_pose_t = scan_pose_time(self.scan_t, msg.time_increment, len(msg.ranges))
@@ -112,15 +110,10 @@ class CertificateEvaluator(Node):
                 self.evaluate(fresh=True)
 
     def on_odom(self, msg, raw) -> None:
-        pose = m.pose_xyyaw(msg.pose.pose)
-        if not all(map(math.isfinite, pose)):
-            raise ValueError("non-finite odometry pose")
-        self.history.add(m.stamp_seconds(msg.header.stamp), pose)
+        self.history.add(m.stamp_seconds(msg.header.stamp), m.pose_xyyaw(msg.pose.pose))
 
     def on_goal(self, msg, raw) -> None:
         goal = np.array([msg.x, msg.y], dtype=np.float64)
-        if not np.isfinite(goal).all():
-            raise ValueError("non-finite goal")
         self.goal, self.goal_t = goal, m.stamp_seconds(msg.header.stamp)
         self.goals.append((self.goal_t, goal))
         if self.pending and (self.params.goal_sync_s <= 0 or self.goal_t >= self.scan_t - 1e-9):

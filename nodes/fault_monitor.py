@@ -1,15 +1,24 @@
-"""Fault monitor: liveliness of the required nodes and staleness of key topics → faults + e-stop.
+"""Fault monitor: liveliness, valid-sample staleness, certificates, clock and drivers' faults → the latched e-stop.
 
-A required node whose liveliness token vanishes (crash, SIGKILL: seen in milliseconds; a frozen
-process at lease expiry), one never seen within `startup_grace_s`, or a watched topic silent for
-longer than its limit raises a `locus_msgs/Fault` (BLOCK, never dropped) and engages the e-stop,
-which is re-published at `rate_hz` as a heartbeat the motor bridge requires. Faults clear when the
-condition does; with `latch` the e-stop stays engaged until the monitor restarts.
+Feeds `locus_runtime.faults.Policy` and publishes what it decides: every fault raised or cleared on
+`faults` (BLOCK, never dropped), the e-stop heartbeat on `estop` at `rate_hz` (the motor bridge
+zeroes without it), and the operator's view on `estop_state`. Conditions:
+- a required node's liveliness token vanishes (crash: milliseconds; a frozen process: at the Zenoh
+  lease, ≈ 0.75 s with `lease: 1000`), or one never appears within `startup_grace_s`;
+- a watched topic has no decodable, *valid* sample (finite numbers, a scan with returns) within its
+  limit: garbage is counted as malformed per topic and refreshes nothing;
+- the current scan's certificate has h > 0 (an obstacle inside the margin) or no CBF-feasible candidate;
+- the wall clock steps against the monotonic clock (sim time is monotonic by construction);
+- a driver's Fault on `faults` (lidar/*, motor/*), with the severity the driver gave it;
+- `locus estop` / `locus estop clear` on `estop_request`.
+Node events and requests are answered at once, not at the next tick: the sim clock may crawl.
 """
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 
+from locus_runtime import faults
 from locus_runtime import messages as m
 from locus_runtime.bus import TOPICS
 from locus_runtime.config import ConfigError
@@ -22,7 +31,7 @@ class Params:
     required: list[str] | None = None  # default: every graph node with required: true (but this one)
     topics: dict[str, float] = field(default_factory=lambda: {"scan": 0.5, "certificates": 0.5, "cmd_vel": 0.5})
     startup_grace_s: float = 5.0
-    latch: bool = False
+    clock_jump_s: float = 0.5  # wall clock step (either way) against the monotonic clock between ticks
 
 
 class FaultMonitor(Node):
@@ -40,21 +49,53 @@ class FaultMonitor(Node):
                             [n for n, spec in self.graph.nodes.items() if spec.required and n != self.name])
         self.alive: set[str] = set()
         self.seen: set[str] = set()
-        self.last: dict[str, float] = {}
-        self.active: dict[str, str] = {}  # fault code → message
-        self.latched = ""
+        self.last: dict[str, float] = {}  # topic → clock time of its last valid sample
+        self.certificate = None  # the latest certificate of a current (not stale) scan
+        self.policy = faults.Policy()
+        self.request = (0, False, "")  # the latest operator request answered: id, accepted, message
         self.start_t = None
+        self.clock_ref = None  # (clock, monotonic) at the last tick
         self.pub_fault = self.publisher("faults", block=True)
         self.pub_estop = self.publisher("estop", block=True)
-        for topic in self.params.topics:
-            self.bus.subscribe(topic, lambda raw, topic=topic: self.on_topic(topic))
+        self.pub_state = self.publisher("estop_state", block=True)
+        for topic in sorted(set(self.params.topics) | {"certificates"}):
+            self.subscribe(topic, lambda msg, raw, topic=topic: self.on_topic(topic, msg))
+        self.subscribe("faults", self.on_fault)
+        self.subscribe("estop_request", self.on_request)
         self.bus.watch_nodes(self.on_node)
         self.pub_estop.wait_matched(2.0)  # the first put after declare can be lost
-        self.pub_estop.put(m.make("locus_msgs/msg/EStop", self.clock.now(), "", engaged=False, reason="starting"))
+        self.pub_estop.put(m.make("locus_msgs/msg/EStop", self.clock.now(), "", engaged=True, reason="starting"))
 
-    def on_topic(self, topic: str) -> None:
-        self.counters.add(topic, "received")
-        self.last[topic] = self.clock.now()
+    # ---- inputs ----
+
+    def on_topic(self, topic: str, msg) -> None:
+        reason = faults.invalid_reason(msg)
+        if reason:
+            raise ValueError(f"invalid {topic}: {reason}")  # counted as malformed; refreshes nothing
+        if topic in self.params.topics:
+            self.last[topic] = self.clock.now()
+        if topic == "certificates" and not msg.stale_scan:
+            self.certificate = msg
+
+    def on_fault(self, msg, raw) -> None:
+        if msg.source == self.name:
+            return
+        if msg.severity not in faults.SEVERITY_NAMES:
+            raise ValueError(f"fault severity {msg.severity} is not INFO, WARN or ERROR")
+        self.log("driver_fault" if msg.active else "driver_fault_cleared", level="error" if msg.active else "info",
+                 source=msg.source, code=msg.code, severity=faults.SEVERITY_NAMES[msg.severity], message=msg.message)
+        self.policy.external_fault(msg.source, msg.code, msg.severity, msg.message, msg.active)
+        self.evaluate()
+
+    def on_request(self, msg, raw) -> None:
+        if msg.engage:
+            accepted, message = True, self.policy.operator_estop(msg.requester, msg.reason)
+        else:
+            accepted, message = self.policy.clear()
+        self.request = (msg.id, accepted, message)
+        self.log("estop_request", level="warn", engage=msg.engage, requester=msg.requester, accepted=accepted,
+                 message=message)
+        self.evaluate()
 
     def on_node(self, name: str, alive: bool) -> None:
         with self.lock:
@@ -63,13 +104,16 @@ class FaultMonitor(Node):
                 self.seen.add(name)
             else:
                 self.alive.discard(name)
-                if name in self.required and not self.stop_event.is_set():
-                    self.log("node_lost", level="error", node=name)
+            if name in self.required and not self.stop_event.is_set():
+                self.log("node_up" if alive else "node_lost", level="info" if alive else "error", node=name)
+                self.evaluate()
+
+    # ---- policy ----
 
     def conditions(self, now: float) -> dict[str, str]:
-        """Active fault code → message, from liveliness and topic ages."""
+        """Active fault code → message, from liveliness, valid-sample ages and the current certificate."""
         out = {}
-        in_grace = now - self.start_t < self.params.startup_grace_s
+        in_grace = self.start_t is None or now - self.start_t < self.params.startup_grace_s
         for name in sorted(self.required - self.alive):
             if name in self.seen:
                 out[f"node_lost/{name}"] = f"required node {name} is gone"
@@ -79,29 +123,61 @@ class FaultMonitor(Node):
             last = self.last.get(topic)
             if last is None:
                 if not in_grace:
-                    out[f"topic_silent/{topic}"] = f"no {topic} received"
+                    out[f"topic_silent/{topic}"] = f"no valid {topic} received"
             elif now - last > limit:
-                out[f"topic_stale/{topic}"] = f"{topic} stale for {now - last:.2f} s (limit {limit} s)"
+                out[f"topic_stale/{topic}"] = f"no valid {topic} for {now - last:.2f} s (limit {limit} s)"
+        cert = self.certificate
+        if cert is not None and cert.h > 0:
+            out["unsafe_scan/h"] = f"h = {cert.h:.3f} > 0 on scan {cert.scan_seq}"
+        if cert is not None and not cert.cbf_feasible:
+            out["cbf_infeasible/candidates"] = f"no CBF-feasible candidate on scan {cert.scan_seq}"
         return out
+
+    def clock_jump(self, now: float) -> str:
+        """A wall-clock step since the last tick ('' if none); sim time never steps back (Clock.set)."""
+        mono, ref = time.monotonic(), self.clock_ref
+        self.clock_ref = (now, mono)
+        if self.graph.use_sim_time or ref is None:
+            return ""
+        step = (now - ref[0]) - (mono - ref[1])
+        return f"wall clock stepped {step:+.3f} s" if abs(step) > self.params.clock_jump_s else ""
 
     def tick(self) -> None:
         now = self.clock.now()
         if self.start_t is None:
             self.start_t = now
-        current = self.conditions(now)
-        for code in sorted(set(current) - set(self.active)):
-            self.publish_fault(now, code, current[code], True)
-        for code in sorted(set(self.active) - set(current)):
-            self.publish_fault(now, code, self.active[code], False)
-        self.active = current
-        if current and self.params.latch and not self.latched:
-            self.latched = "; ".join(current.values())
-        reason = self.latched or "; ".join(current.values())
-        self.pub_estop.put(m.make("locus_msgs/msg/EStop", now, "", engaged=bool(reason), reason=reason))
+        jump = self.clock_jump(now)
+        if jump:
+            self.publish_fault(now, self.policy.event("clock_jump/wall", jump))
+            self.last = dict.fromkeys(self.last, now)  # ages measured across the step mean nothing
+        self.evaluate()
 
-    def publish_fault(self, now: float, code: str, message: str, active: bool) -> None:
-        self.log("fault" if active else "fault_cleared", level="error" if active else "info", code=code, message=message)
-        self.pub_fault.put(m.fault(now, self.name, code, message, active))
+    def evaluate(self) -> None:
+        now = self.clock.now()
+        current = self.conditions(now)
+        complete = self.required <= self.alive and set(self.last) >= set(self.params.topics)
+        if not self.policy.armed and complete and not any(faults.severity_of(c) >= faults.ERROR for c in current):
+            self.policy.arm()
+            self.log("armed", required=sorted(self.required), topics=sorted(self.params.topics))
+        for transition in self.policy.update(current):
+            self.publish_fault(now, transition)
+        self.pub_estop.put(m.make("locus_msgs/msg/EStop", now, "", engaged=self.policy.engaged,
+                                  reason=self.policy.reason))
+        request_id, accepted, message = self.request
+        self.pub_state.put(m.msg_class("locus_msgs/msg/EStopState")(
+            header=m.header(now), engaged=self.policy.engaged, latched=bool(self.policy.latched),
+            reason=self.policy.reason, causes=self.policy.severe(), last_request_id=request_id,
+            last_request_accepted=accepted, last_request_message=message))
+
+    def publish_fault(self, now: float, t: faults.Transition) -> None:
+        self.log("fault" if t.active else "fault_cleared", level="error" if t.active else "info", code=t.code,
+                 severity=faults.SEVERITY_NAMES[t.severity], message=t.message)
+        self.pub_fault.put(m.fault(now, self.name, t.code, t.message, t.active, severity=t.severity))
+
+    def teardown(self) -> None:
+        if hasattr(self, "pub_estop"):  # last words: stop the wheels now rather than at the heartbeat timeout
+            self.pub_estop.put(m.make("locus_msgs/msg/EStop", self.clock.now(), "", engaged=True,
+                                      reason="fault monitor stopped"))
 
 
 NODE = FaultMonitor

@@ -53,8 +53,6 @@ class LidarSim(Node):
         if k % self.every or k <= self.last_step:
             return
         pose = np.array(m.pose_xyyaw(msg.pose.pose), dtype=np.float64)
-        if not np.isfinite(pose).all():
-            raise ValueError("non-finite ground-truth pose")
         self.last_step = k
         if self.world.has_motion:
             self.world.set_time(t)

@@ -44,15 +44,10 @@ class Odometry(Node):
             self.subscribe("imu", self.on_imu)
 
     def on_imu(self, msg, raw) -> None:
-        yaw = m.yaw_of(msg.orientation)
-        if not math.isfinite(yaw):
-            raise ValueError("non-finite IMU orientation")
-        self.imu_yaw = yaw
+        self.imu_yaw = m.yaw_of(msg.orientation)
 
     def on_goal(self, msg, raw) -> None:
         x, y, _ = m.pose_xyyaw(msg.pose)
-        if not (math.isfinite(x) and math.isfinite(y)):
-            raise ValueError("non-finite goal")
         self.goal = np.array([x, y])
         self.log("goal", x=x, y=y)
 

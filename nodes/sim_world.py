@@ -5,6 +5,14 @@ time, plus ground truth, simulated wheel ticks and IMU yaw, and a `sim_status` w
 collision and goal arrival (latched). With `lockstep`, at every scan instant it waits (bounded) for
 the wheel command derived from that scan, so the distributed loop applies each command from the
 moment of its observation — as the in-process benchmark does — at any speed.
+
+Firmware heartbeat: like the OpenCR, which zeroes the wheels when its heartbeat stops changing for
+500 ms, the plant applies zero once no (decodable, finite) wheel_cmd has arrived for
+`heartbeat_timeout_s` of sim time: every wheel_cmd sample is a heartbeat (the bridge sends them at
+its rate_hz). The first step that starts more than the timeout after the last one applies zero, so a
+dead bridge stops the simulated robot within 0.5 s + one step. Sim time, not wall time: it is the time
+the plant moves in (under lockstep a dead bridge also slows the clock, which must not stretch the
+distance driven blind).
 """
 from __future__ import annotations
 
@@ -16,6 +24,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from locus_runtime import messages as m
+from locus_runtime import opencr as oc
 from locus_runtime.config import ConfigError
 from locus_runtime.node import Node
 from locus_runtime.plant import Plant
@@ -33,6 +42,11 @@ class Params:
     ticks_per_rev: int = 4096
     imu_yaw_noise_std: float = 0.0
     seed: int = 0
+    heartbeat_timeout_s: float = oc.HEARTBEAT_TIMEOUT_S  # sim seconds without wheel_cmd → wheels zero
+
+    def __post_init__(self):
+        if self.heartbeat_timeout_s <= 0:
+            raise ConfigError(f"heartbeat_timeout_s: must be positive, got {self.heartbeat_timeout_s}")
 
 
 class SimWorld(Node):
@@ -47,6 +61,9 @@ class SimWorld(Node):
         self.plant = Plant(self.scenario, self.profile)
         self.wheels = np.zeros(2)  # commanded wheel speeds (rad/s), held
         self.cmd_source_t = -math.inf  # stamp of the scan the held command derives from
+        self.sim_t = 0.0  # the plant's time, for the heartbeat
+        self.heartbeat_t = -math.inf  # sim time of the last wheel_cmd
+        self.heartbeat_lost = False
         self.cmd_cond = threading.Condition()
         self.rng = np.random.default_rng(self.params.seed)
         # ground truth is the simulated lidar's input: with lockstep a lost scan-instant sample stalls the
@@ -61,6 +78,7 @@ class SimWorld(Node):
             raise ValueError("non-finite wheel velocity")
         with self.cmd_cond:
             self.wheels = wheels
+            self.heartbeat_t = self.sim_t
             self.cmd_source_t = max(self.cmd_source_t, m.stamp_seconds(msg.source_stamp))
             self.cmd_cond.notify_all()
 
@@ -107,15 +125,28 @@ class SimWorld(Node):
         while not self.stop_event.is_set():
             if self.params.lockstep and k % scan_every == 0:
                 self.wait_for_command(t)
-            with self.cmd_cond:
-                wheels = self.wheels.copy()
+            wheels = self.firmware_wheels(t)
             k += 1
             t = k * dt
             self.plant.advance(wheels, dt, t)
             ahead = wall0 + t / speed - time.monotonic()
             if ahead > 0:
                 self.stop_event.wait(ahead)
+            with self.cmd_cond:
+                self.sim_t = t
             self.publish_state(t, k)
+
+    def firmware_wheels(self, t: float) -> np.ndarray:
+        """The held wheel command, or zero when its heartbeat stopped (the OpenCR firmware's rule)."""
+        with self.cmd_cond:
+            silent_s = t - self.heartbeat_t
+            lost = silent_s > self.params.heartbeat_timeout_s + 1e-9
+            wheels = np.zeros(2) if lost else self.wheels.copy()
+        if lost != self.heartbeat_lost and math.isfinite(silent_s):
+            self.log("heartbeat_lost" if lost else "heartbeat_restored", level="warn" if lost else "info",
+                     sim_time=round(t, 4), silent_s=round(silent_s, 4))
+        self.heartbeat_lost = lost
+        return wheels
 
     def teardown(self) -> None:
         plant = getattr(self, "plant", None)

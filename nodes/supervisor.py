@@ -40,21 +40,18 @@ class Supervisor(Node):
         self.last_cert_t = None
         self.start_t = None  # first tick: the startup grace before "no certificates" is a fault
         self.failsafe_reason = ""
-        self.pub_cmd = self.publisher("cmd_vel", block=True)
+        self.pub_cmd = self.publisher("cmd_vel", block=True, identify=True)  # the motor bridge checks the sender
         self.pub_mode = self.publisher("mode", block=True)
         self.subscribe("certificates", self.on_certificates)
 
     def values(self, msg) -> CandidateValues:
-        """CertificateState → the controller's CandidateValues (batch of one), validated."""
+        """CertificateState → the controller's CandidateValues (batch of one).
+
+        Node.subscribe has checked sizes (the grid's) and finiteness; the candidates must be this grid's."""
         grid = np.stack([np.asarray(msg.candidate_v), np.asarray(msg.candidate_omega)], -1)
         h_next, v_next = np.asarray(msg.h_next, dtype=np.float64), np.asarray(msg.v_next, dtype=np.float64)
-        if grid.shape != self.controller.grid.shape or h_next.shape != (len(grid),) or v_next.shape != (len(grid),):
-            raise ValueError(f"certificates for {len(grid)} candidates, controller has {len(self.controller.grid)}")
         if not np.allclose(grid, self.controller.grid, atol=1e-6):
             raise ValueError("certificates were evaluated on a different candidate grid")
-        scalars = np.array([msg.h, msg.v, msg.goal_range])
-        if not (np.isfinite(scalars).all() and np.isfinite(h_next).all() and np.isfinite(v_next).all()):
-            raise ValueError("non-finite certificate value")
         return CandidateValues(h=np.array([msg.h]), V=np.array([msg.v]), h_next=h_next[None], V_next=v_next[None],
                                rho=np.array([msg.goal_range]))
 

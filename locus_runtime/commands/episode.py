@@ -23,7 +23,7 @@ def resolve_checkpoint(graph, profile) -> Path:
 
 def run_episode(graph, profile, scenario, limit_s: float, run_dir: Path, *, checkpoint: Path, headless: bool,
                 verbose: bool, record: Path | None, json_path: Path | None, png: Path | None,
-                command: str = "locus sim") -> None:
+                command: str = "locus sim", secure: Path | None = None) -> None:
     """Launch `graph`, show a live status line (plain lines when headless), write outcome JSON + PNG, exit."""
     from rich.console import Console  # noqa: PLC0415
 
@@ -49,13 +49,13 @@ def run_episode(graph, profile, scenario, limit_s: float, run_dir: Path, *, chec
                 last[0] = time.monotonic()
                 console.print(line, highlight=False, soft_wrap=True)
         outcome = run_sim(graph, limit_s, run_dir, sink=sink, on_status=show, record=record,
-                          on_end=lambda _: ended.set())
+                          on_end=lambda _: ended.set(), secure=secure)
     else:
         from rich.live import Live  # noqa: PLC0415
 
         with Live(console=console, refresh_per_second=8, transient=False) as live:
             outcome = run_sim(graph, limit_s, run_dir, sink=sink, on_status=lambda s: live.update(s), record=record,
-                              on_end=lambda _: ended.set())
+                              on_end=lambda _: ended.set(), secure=secure)
     log_file.close()
     json_out = json_path or run_dir / "outcome.json"
     png_out = png or run_dir / "trajectory.png"

@@ -32,6 +32,8 @@ def _bus(robot: Optional[str], endpoint: Optional[str]):
 
 
 RobotOpt = typer.Option(None, "--robot", help="robot namespace (default: the most recently launched graph)")
+SecureOpt = typer.Option(None, "--secure", help="a `locus certs init` folder: mutual TLS, one identity per "
+                         "process, access control at the router (docs/security.md)")
 EndpointOpt = typer.Option(None, "--endpoint", help="router endpoint tcp/host:port (default: from the running graph)")
 
 
@@ -48,6 +50,7 @@ def sim(
     headless: bool = typer.Option(False, help="no live status line: plain progress lines (for CI / logs)"),
     record: Optional[Path] = typer.Option(None, help="record the whole bus to this MCAP file (`locus check` re-runs it)"),
     verbose: bool = typer.Option(False, "-v", "--verbose", help="stream every node's log lines"),
+    secure: Optional[Path] = SecureOpt,
 ):
     """Drive the simulated robot to its goal across the real node processes; print and save the outcome."""
     from locus_runtime.commands.episode import resolve_checkpoint, run_episode  # noqa: PLC0415
@@ -69,7 +72,7 @@ def sim(
     sc = load_scenario(g.scenario)
     run_dir = out or Path("runs") / "sim" / f"{sc.name}-{time.strftime('%Y%m%d-%H%M%S')}"
     run_episode(g, profile, sc, timeout or profile.episode_s, run_dir, checkpoint=ckpt, headless=headless,
-                verbose=verbose, record=record, json_path=json_path, png=png)
+                verbose=verbose, record=record, json_path=json_path, png=png, secure=secure)
 
 
 @app.command()
@@ -81,6 +84,7 @@ def launch(
                                        "`hosts` (robot, laptop); the router only if this host runs it"),
     endpoint: Optional[str] = typer.Option(None, "--endpoint", help="a host without the router: reach it here, "
                                            "tcp/ROBOT_IP:7447 (default: hosts.<host>.connect)"),
+    secure: Optional[Path] = SecureOpt,
 ):
     """Start the router and every node of GRAPH (or one host's share), stream their logs; Ctrl-C stops them cleanly."""
     from locus_runtime.launcher import Launcher  # noqa: PLC0415
@@ -88,7 +92,7 @@ def launch(
     from locus_runtime.sim_session import write_endpoint  # noqa: PLC0415
 
     g = load_graph(graph)
-    launcher = Launcher(g, run_dir=out, record=record, host=host, endpoint=endpoint)
+    launcher = Launcher(g, run_dir=out, record=record, host=host, endpoint=endpoint, secure=secure)
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
@@ -197,13 +201,17 @@ def topic_hz(topic: str = typer.Argument(...), window: float = typer.Option(1.0,
 
 @app.command()
 def nodes(robot: Optional[str] = RobotOpt, endpoint: Optional[str] = EndpointOpt):
-    """Nodes alive on the bus (from their liveliness tokens)."""
+    """Nodes alive on the bus (from their liveliness tokens) and the fault monitor's e-stop state."""
+    from locus_runtime.commands.estop import describe, read_state  # noqa: PLC0415
+
     with _bus(robot, endpoint) as bus:
         alive = bus.alive_nodes()
+        state = read_state(bus, timeout_s=1.0)
     for name in alive:
         print(name)
     if not alive:
         print("no nodes alive", file=sys.stderr)
+    print(describe(state) if state is not None else "e-stop: unknown (no fault monitor heard)")
 
 
 @app.command()

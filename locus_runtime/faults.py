@@ -1,0 +1,147 @@
+"""The fault policy: which conditions are faults, how severe, and the latched e-stop they raise.
+
+Pure logic, no bus: `nodes/fault_monitor.py` feeds it conditions (liveliness, topic ages, the
+current certificate, clock steps), drivers' own Faults and operator requests, and publishes what
+it answers. Severities are those of `locus_msgs/Fault` (INFO, WARN, ERROR). An ERROR condition
+engages the e-stop and latches it: the e-stop stays engaged after the condition is gone, until an
+operator clears it, and a clear is refused while any ERROR condition is still active. Until the
+graph has been complete once (`arm()`: every required node up, every watched topic valid), ERROR
+conditions engage the e-stop without latching, so a graph that comes up slowly, or whose first
+nodes stutter while the others load, drives once it is complete; afterwards losing anything latches.
+An operator e-stop always latches.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+INFO, WARN, ERROR = 0, 1, 2
+SEVERITY_NAMES = {INFO: "info", WARN: "warn", ERROR: "error"}
+
+# The monitor's own fault codes (prefix before '/') → severity; drivers send their severity themselves.
+SEVERITY: dict[str, int] = {
+    "node_lost": ERROR,  # a required node's liveliness token vanished (crash, or a frozen one at lease expiry)
+    "node_missing": ERROR,  # a required node never came up (startup: does not latch)
+    "topic_stale": ERROR,  # no decodable, valid sample within the topic's limit
+    "topic_silent": ERROR,  # no valid sample ever (startup: does not latch)
+    "unsafe_scan": ERROR,  # h > 0 on the current scan: an obstacle inside the collision margin
+    "cbf_infeasible": WARN,  # no candidate satisfies the CBF condition: the supervisor takes the least violating
+    "clock_jump": ERROR,  # the node clock stepped against the monotonic clock: every age above is void
+    "operator": ERROR,  # `locus estop`
+}
+STARTUP = {"node_missing", "topic_silent"}
+
+# LaserScan ranges may be +inf (no return, REP 117); every other float must be finite.
+INF_ALLOWED = {("sensor_msgs/msg/LaserScan", "ranges"), ("sensor_msgs/msg/LaserScan", "intensities")}
+
+
+def severity_of(code: str) -> int:
+    return SEVERITY[code.split("/", 1)[0]]
+
+
+def invalid_reason(msg, _type: str | None = None) -> str:
+    """Why a decoded message is not a valid sample ('' when it is): a NaN anywhere, an infinity
+    outside a LaserScan's ranges, a scan whose ranges are empty or all without a return."""
+    typename = _type or msg.__msgtype__
+    for name in msg.__dataclass_fields__:
+        if name == "__msgtype__":
+            continue
+        value = getattr(msg, name)
+        if hasattr(value, "__msgtype__"):
+            reason = invalid_reason(value)
+        elif isinstance(value, float):
+            reason = "" if math.isfinite(value) else f"{name} is {value}"
+        elif isinstance(value, np.ndarray) and value.dtype.kind == "f":
+            bad = np.isnan(value) if (typename, name) in INF_ALLOWED else ~np.isfinite(value)
+            reason = f"{name} has {int(bad.sum())} non-finite values" if bad.any() else ""
+        else:
+            reason = ""
+        if reason:
+            return reason
+    if typename == "sensor_msgs/msg/LaserScan" and not np.isfinite(np.asarray(msg.ranges)).any():
+        return "ranges has no return"
+    return ""
+
+
+@dataclass
+class Transition:
+    """A fault raised (`active`) or cleared, to publish and log."""
+
+    code: str
+    severity: int
+    message: str
+    active: bool
+
+
+@dataclass
+class Policy:
+    """Active conditions, drivers' faults and the e-stop latch."""
+
+    active: dict[str, str] = field(default_factory=dict)  # own fault code → message
+    external: dict[tuple[str, str], tuple[int, str]] = field(default_factory=dict)  # (source, code) → (severity, msg)
+    latched: str = ""  # why the e-stop is latched ('' when not)
+    latched_by: str = ""  # the code that latched it first
+    armed: bool = False  # the graph has been complete once: ERROR conditions latch from now on
+
+    def arm(self) -> None:
+        self.armed = True
+
+    def update(self, conditions: dict[str, str]) -> list[Transition]:
+        """Replace the monitor's own active conditions; ERROR ones latch the e-stop."""
+        out = [Transition(c, severity_of(c), conditions[c], True) for c in sorted(set(conditions) - set(self.active))]
+        out += [Transition(c, severity_of(c), self.active[c], False) for c in sorted(set(self.active) - set(conditions))]
+        self.active = dict(conditions)
+        for t in out:
+            if t.active:
+                self._latch(t.code, t.severity, t.message)
+        return out
+
+    def event(self, code: str, message: str) -> Transition:
+        """A condition that is over as soon as it happens (a clock jump): it latches, nothing stays active."""
+        self._latch(code, severity_of(code), message)
+        return Transition(code, severity_of(code), message, True)
+
+    def external_fault(self, source: str, code: str, severity: int, message: str, active: bool) -> None:
+        """A driver's Fault: ERROR ones latch the e-stop while raised."""
+        key = (source, code)
+        if active:
+            self.external[key] = (severity, message)
+            self._latch(f"{source}:{code}", severity, message)
+        else:
+            self.external.pop(key, None)
+
+    def _latch(self, code: str, severity: int, message: str) -> None:
+        if self.armed and severity >= ERROR and code.split("/", 1)[0] not in STARTUP and not self.latched:
+            self.latched, self.latched_by = message, code
+
+    def severe(self) -> list[str]:
+        """The ERROR causes active now, own and drivers'."""
+        own = [f"{c}: {msg}" for c, msg in sorted(self.active.items()) if severity_of(c) >= ERROR]
+        ext = [f"{src}:{c}: {msg}" for (src, c), (sev, msg) in sorted(self.external.items()) if sev >= ERROR]
+        return own + ext
+
+    def operator_estop(self, requester: str, reason: str) -> str:
+        message = f"operator e-stop by {requester or 'unknown'}" + (f": {reason}" if reason else "")
+        self.latched, self.latched_by = message, "operator"
+        return message
+
+    def clear(self) -> tuple[bool, str]:
+        """An operator's clear: (accepted, what to tell them). Refused while a severe cause is active."""
+        causes = self.severe()
+        if causes:
+            return False, "refused, still active: " + "; ".join(causes)
+        was, self.latched, self.latched_by = self.latched, "", ""
+        return True, f"cleared (was: {was})" if was else "nothing was latched"
+
+    @property
+    def reason(self) -> str:
+        """Why the e-stop is engaged ('' when it is not): the latch, else any active severe cause."""
+        if self.latched:
+            return f"latched: {self.latched}"
+        return "; ".join(self.severe())
+
+    @property
+    def engaged(self) -> bool:
+        return bool(self.reason)
