@@ -201,8 +201,8 @@ def graph(prior_checkpoint):
 def nodes(graph, router):
     built = {}
     try:
-        for name in NODE_TOPICS:
-            built[name] = build(graph, name, router)
+        for name in NODE_TOPICS:  # each in its own namespace: no node hears another's outputs over the router
+            built[name] = build(graph.replace(robot=f"fuzz_{name}"), name, router)
         yield built
     finally:
         for node in built.values():
@@ -242,15 +242,10 @@ def test_every_input_survives_generated_and_mutated_payloads(nodes, bases, name,
     reasons = node.counters.reasons(topic)
     assert {"undecodable", "wrong_type"} <= set(reasons), reasons  # both generated on every topic
     assert reasons.get("bad_stamp", 0) + reasons.get("non_finite", 0) + reasons.get("out_of_range", 0) > 0, reasons
-    # the node still works: a valid sample is accepted. Only this thread's verdicts count: the other
-    # in-process nodes' outputs (the fuzzed supervisor's cmd_vel, …) reach the node over the router too
-    refused, me, malformed = [], threading.get_ident(), node.malformed
-    node.malformed = lambda *a: (refused.append(a) if threading.get_ident() == me else None, malformed(*a))
-    try:
-        node.inputs[topic](sample(topic, TOPICS[topic], m.encode(bases[topic])))
-    finally:
-        node.malformed = malformed
-    assert not refused, refused
+    # the node still works: a valid sample is accepted
+    valid = node.counters.snapshot()[topic]["malformed"]
+    node.inputs[topic](sample(topic, TOPICS[topic], m.encode(bases[topic])))
+    assert node.counters.snapshot()[topic]["malformed"] == valid
     print(f"{name}/{topic}: {counts} reasons={reasons}")
 
 
