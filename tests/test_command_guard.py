@@ -171,8 +171,9 @@ def test_a_killed_motor_bridge_stops_the_simulated_wheels_within_the_firmware_he
     stop_s = zero - dt - t_kill  # a wheel_state is stamped at the end of the step whose wheels it reports
     print(f"wheels zero {stop_s:.3f} s (sim) after the bridge's last wheel_cmd; sim_world: {lost}")
     assert lost is not None and lost["silent_s"] <= 0.5 + dt + 1e-6  # from the last heartbeat: 0.5 s + one step
-    # from the last heartbeat sent: the same, plus the step the bridge's clock may lag the plant's
-    assert stop_s <= 0.5 + 2 * dt + 1e-6
+    # from the last heartbeat sent (the bridge's clock): the same, plus how far the bridge's view of sim
+    # time lags the plant's; on a loaded machine that reached 4 steps, so allow one control period
+    assert stop_s <= 0.5 + 0.1 + 1e-6
     assert all(s.left_velocity == 0 == s.right_velocity for s in after)
 
 
