@@ -39,7 +39,8 @@ nodes:
   fault_monitor:
     host: robot
     params:
-      topics: {scan: 0.5, certificates: 0.5, cmd_vel: 0.5, odom: 0.2, wheel_state: 0.2}
+      # scan: 0.7 s = one revolution lost to a bad packet (0.4 s gap at 5 Hz) plus 0.3 s of jitter
+      topics: {scan: 0.7, certificates: 0.5, cmd_vel: 0.5, odom: 0.2, wheel_state: 0.2}
   certificate_evaluator:
     host: laptop
     params: {stale_grace_s: 0.01, goal_sync_s: 0.0}

@@ -31,4 +31,5 @@ nodes:
     params: {seed: 0, certificate_timeout_s: 0.5}
   fault_monitor:
     params:
-      topics: {scan: 0.5, certificates: 0.5, cmd_vel: 0.5, odom: 0.2, wheel_state: 0.2}
+      # scan: 0.7 s = one revolution lost to a bad packet (0.4 s gap at 5 Hz) plus 0.3 s of jitter
+      topics: {scan: 0.7, certificates: 0.5, cmd_vel: 0.5, odom: 0.2, wheel_state: 0.2}

@@ -53,6 +53,9 @@ TOPICS: dict[str, str] = {
     "ground_truth": "nav_msgs/msg/Odometry",
     "sim_status": "locus_msgs/msg/SimStatus",
     "clock": "rosgraph_msgs/msg/Clock",
+    "tf": "tf2_msgs/msg/TFMessage",  # REP-105 frames (locus_runtime/tf.py)
+    "tf_static": "tf2_msgs/msg/TFMessage",  # re-published every second: Zenoh has no latching
+    "diagnostics": "diagnostic_msgs/msg/DiagnosticArray",  # every node: its input counters (diagnostics.py)
 }
 
 

@@ -5,14 +5,15 @@ Heavy imports (torch, zenoh, cvxpy) happen inside commands so `locus --help` sta
 import typer
 
 from locus_runtime.config import ConfigError
-from locus_runtime.commands import baselines, bench, certs, estop, evaluate, lidar, record, rehearse, runtime, train
+from locus_runtime.commands import baselines, bench, certs, estop, evaluate, lidar, record, rehearse, runtime, train, view
+from locus_runtime.commands import faults_bench  # noqa: F401 - registers `locus bench faults`
 
 app = typer.Typer(
     help="LOCUS: certified-safe learned lidar navigation — train, verify, evaluate, run.",
     no_args_is_help=True,
     pretty_exceptions_show_locals=False,
 )
-for group in (evaluate, baselines, train, bench, runtime, rehearse, record, lidar, certs, estop):
+for group in (evaluate, baselines, train, bench, runtime, rehearse, record, lidar, certs, estop, view):
     app.add_typer(group.app)
 
 

@@ -5,8 +5,8 @@ Input: `CandidateValues` (h, V now and h', V' for every candidate input). Per-ro
 holds. Both modes enforce the CBF condition h' ≤ (1 − α_h) h on every candidate that satisfies it:
 a violating candidate is chosen only when none satisfies it (and the decision says so).
 
-Goal-seeking: argmin λ1‖u‖ + λ2(V' − α_V V) + λ3[h' − (1 − α_h)h]₊ over the CBF-feasible set
-(`clf_term: leaky` uses the paper's λ2[V' − α_V V]₊);
+Goal-seeking: argmin λ1‖u‖ + λ2(V' − α_V V) + λ3[h' − (1 − α_h)h]₊ over the CBF-feasible set, the
+least-violating candidate when that set is empty (`clf_term: leaky` uses the paper's λ2[V' − α_V V]₊);
 if the chosen input violates the CLF condition, switch to exploratory with h_0 = h, V_0 = V.
 Exploratory: sample from Pr(u) ∝ exp(−(λ1[h' − (1−α_h)h]₊ + λ2[|h' − h_0| − ε_h]₊ + λ3 v² + λ4 (ω/ω_max)²)),
 zero where the CBF condition fails or |h' − h_0| ≥ ε_h; back to goal-seeking once V < α_V V_0.
@@ -122,10 +122,12 @@ class HybridController:
         back = (mode == EXPLORATORY) & (vals.V < self.cfg.alpha_v * V0)
         mode[back] = GOAL_SEEKING
 
-        # goal-seeking: penalty argmin restricted to CBF-feasible candidates when there are any
+        # goal-seeking: penalty argmin over the CBF-feasible candidates; with none, the least-violating one
+        # (not the penalty argmin over all: a learned V of large scale can outbid λ3 there and drive on into
+        # the obstacle; the motor bridge's guard would zero that command)
         cost = self.goal_cost(vals, cbf_viol)
-        cost = np.where(cbf_ok_all | ~feasible[:, None], cost, np.inf)
-        choice = cost.argmin(1)
+        cost = np.where(cbf_ok_all, cost, np.inf)
+        choice = np.where(feasible, cost.argmin(1), cbf_viol.argmin(1))
         clf_fails = vals.V_next[rows, choice] - self.cfg.alpha_v * vals.V > 0
         enter = (mode == GOAL_SEEKING) & clf_fails
         mode[enter], h0[enter], V0[enter] = EXPLORATORY, vals.h[enter], vals.V[enter]

@@ -9,6 +9,11 @@ cast at their own instants, and a control step without a new scan re-uses the la
 in the current base frame with the true motion since it was taken (`dynamics.reexpress_points`,
 the function the runtime's certificate evaluator applies with odometry) — or, with
 `compensate=False`, as it was seen, to measure what the compensation is worth.
+
+Sensor realism: a `sensor` (`lidar.native_lidar`) casts the lidar's native beams, corrupts them
+(noise, dropped and spurious returns from `sensor_rng`) and min-pools them to the controller's rays
+as the robot's driver path does; a `thrown` obstacle (`world.ThrownObstacle`) lands in each robot's
+path at a random time.
 """
 from __future__ import annotations
 
@@ -20,8 +25,8 @@ import numpy as np
 from locus_runtime.dynamics import goal_in_body, reexpress_points, step
 from locus_runtime.lidar import scan_points
 from locus_runtime.policy import Observation, Policy
-from locus_runtime.profiles import RobotProfile, scan_period_steps
-from locus_runtime.world import Worlds
+from locus_runtime.profiles import LidarConfig, RobotProfile, scan_period_steps
+from locus_runtime.world import ThrownObstacle, Worlds
 
 
 @dataclass
@@ -35,6 +40,7 @@ class Episodes:
     trajectories: np.ndarray  # (T+1, N, 3) poses; rows after an episode ended repeat the last pose
     modes: np.ndarray  # (T, N) policy mode per control step (-1 if the policy has none / ended)
     step_s: list[float] = field(default_factory=list)  # wall time of each batched policy call
+    thrown: np.ndarray | None = None  # (N,) bool: an obstacle was thrown into this episode
 
     @property
     def n(self) -> int:
@@ -51,6 +57,7 @@ class Episodes:
             "timeouts": int((~self.reached & ~self.collided).sum()),
             "min_clearance_m": float(self.min_clearance.min()),
             "mean_min_clearance_m": float(self.min_clearance.mean()),
+            **({} if self.thrown is None else {"thrown_obstacles": int(self.thrown.sum())}),
         }
 
 
@@ -64,14 +71,22 @@ def observe(worlds: Worlds, poses: np.ndarray, idx: np.ndarray, profile: RobotPr
 def run_episodes(policy: Policy, worlds: Worlds, profile: RobotProfile, seed: int = 0,
                  robot_radius: float | None = None, episode_s: float | None = None,
                  sensor_rng: np.random.Generator | None = None, progress=None,
-                 scan_hz: float | None = None, compensate: bool = True) -> Episodes:
+                 scan_hz: float | None = None, compensate: bool = True, sensor: LidarConfig | None = None,
+                 thrown: ThrownObstacle | None = None, speckle_filter: bool = True) -> Episodes:
     """Run one episode per world, all batched. `progress(step, n_steps)` is called each control step.
 
     `scan_hz` None: a fresh scan every control step (the paper's benchmark). Otherwise scans are cast
     every `scan_period_steps` plant steps and a control step re-uses the latest one, re-expressed at
     the current pose unless `compensate` is False. A rate that puts a scan at every control instant
     (the paper profile's 10 Hz) gives exactly the fresh-every-step episodes.
+
+    `sensor` None casts the controller's rays (corrupted from `sensor_rng` if the profile's lidar says
+    so); a native-beam `sensor` is despeckled before pooling unless `speckle_filter` is False.
+    `thrown`: `worlds` must have been built with `throw_slot=True`; throw times and sides are drawn
+    from a generator seeded by `seed`.
     """
+    if thrown is not None and not worlds.throw_slot:
+        raise ValueError("thrown: build the worlds with Worlds(..., throw_slot=True)")
     n = len(worlds)
     radius = profile.robot_radius if robot_radius is None else robot_radius
     n_steps = int(round((episode_s or profile.episode_s) / profile.control_dt))
@@ -90,6 +105,10 @@ def run_episodes(policy: Policy, worlds: Worlds, profile: RobotProfile, seed: in
     step_s = []
     scan = np.zeros((n, profile.lidar.n_rays, 2))  # latest scan of each robot, in its base frame then
     scan_pose = poses.copy()  # where each robot was when it took that scan
+    if thrown is not None:
+        throw_rng = np.random.default_rng([seed, 0x7412])  # independent of the policy's and the sensor's draws
+        throw_at = throw_rng.uniform(*thrown.window, n)
+        pending = np.ones(n, dtype=bool)
 
     def check(t: float) -> None:
         idx = np.flatnonzero(active)
@@ -104,7 +123,8 @@ def run_episodes(policy: Policy, worlds: Worlds, profile: RobotProfile, seed: in
 
     def take_scan() -> None:
         idx = np.flatnonzero(active)
-        scan[idx] = scan_points(worlds, poses[idx], profile.lidar, sensor_rng, env=idx)
+        scan[idx] = scan_points(worlds, poses[idx], profile.lidar, sensor_rng, env=idx, sensor=sensor,
+                                speckle_filter=speckle_filter)
         scan_pose[idx] = poses[idx]
 
     check(0.0)
@@ -116,6 +136,15 @@ def run_episodes(policy: Policy, worlds: Worlds, profile: RobotProfile, seed: in
             traj[k + 1:] = poses
             break
         t = k * profile.control_dt
+        if thrown is not None:
+            due = np.flatnonzero(pending & active & (throw_at < t + profile.control_dt / 2))
+            pending[due] = False
+            far = np.linalg.norm(poses[due, :2] - worlds.goals[due], axis=1) > \
+                thrown.ahead + thrown.radius + profile.goal_tolerance
+            due = due[far]
+            if due.size:
+                start, velocity, flight = thrown.launch(poses[due], throw_rng)
+                worlds.throw(due, start, velocity, thrown.radius, t, flight)
         if worlds.has_motion:
             worlds.set_time(t)
         fresh = (k * sub) % every == 0
@@ -144,7 +173,8 @@ def run_episodes(policy: Policy, worlds: Worlds, profile: RobotProfile, seed: in
             if k * sub + j + 1 == last_scan:
                 take_scan()
         traj[k + 1] = poses
-    return Episodes(reached, collided, t_goal, min_clear, traj, modes, step_s)
+    return Episodes(reached, collided, t_goal, min_clear, traj, modes, step_s,
+                    None if thrown is None else worlds.thrown.copy())
 
 
 def time_decisions(policy: Policy, observations: list[Observation], repeats: int = 1) -> np.ndarray:

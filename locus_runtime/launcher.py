@@ -15,10 +15,16 @@ adds `recorder` to every node's `start_after` list (sim_world's: the sim clock s
 recorder's liveliness token is up), so a recording misses nothing at the start. The router sends
 to the recorder's session (its id fixed by the launcher) without the express flag: samples pile up in
 batches while the recorder lags, so none are dropped, and the control links stay express.
+
+Failsafe: a node that drives actuators (ACTUATOR_MODULES) defines `failsafe(graph, name, endpoint)`.
+When such a process exits while the launcher is not stopping it (SIGKILL, a crash), the launcher,
+which sees the exit at once (its output pipe closes), calls it to zero the wheels itself: a killed
+motor bridge stops the robot in milliseconds, not after the OpenCR's 500 ms heartbeat timeout.
 """
 from __future__ import annotations
 
 import dataclasses
+import importlib
 import json
 import os
 import secrets
@@ -44,6 +50,7 @@ from locus_runtime.node import (PARENT_ENV, BusConfig, GraphConfig, absolute_pat
 # The folder holding the locus_runtime and nodes packages: the checkout, or site-packages when installed.
 REPO_ROOT = Path(__file__).resolve().parent.parent
 RECORDER = "recorder"
+ACTUATOR_MODULES = ("nodes.motor_bridge",)  # their `failsafe` runs when they die unasked
 
 
 def _installed() -> bool:
@@ -114,6 +121,7 @@ class Proc:
     reader: threading.Thread | None = None
     reported: bool = False
     ready: threading.Event = field(default_factory=threading.Event)  # logged its `ready` event
+    failsafe: Callable[[], str] | None = None  # zeroes the actuators it drove, should it die unasked
 
     @property
     def pid(self) -> int:
@@ -159,6 +167,7 @@ class Launcher:
         self.python = python
         self.procs: list[Proc] = []
         self.lines: deque[str] = deque(maxlen=2000)
+        self.stopping = False
 
     @property
     def endpoint(self) -> str:
@@ -188,6 +197,28 @@ class Launcher:
             formatted = format_line(proc.name, line)
             self.lines.append(formatted)
             self.sink(formatted)
+        code = proc.popen.wait()
+        if proc.failsafe is not None and proc.ready.is_set() and not self.stopping:  # it may have driven
+            self._run_failsafe(proc, code)
+
+    def _run_failsafe(self, proc: Proc, code: int) -> None:
+        t0 = time.monotonic()
+        try:
+            what = proc.failsafe()
+        except Exception as exc:  # noqa: BLE001 - the launcher must outlive a failing failsafe, and say so
+            what = f"FAILED: {type(exc).__name__}: {exc}"
+        line = json.dumps({"t": round(time.time(), 4), "node": "launcher", "level": "error", "event": "failsafe",
+                           "dead": proc.name, "code": code, "done": what, "mono": time.monotonic(),
+                           "took_ms": round((time.monotonic() - t0) * 1e3, 2)})
+        self.lines.append(format_line("launcher", line))
+        self.sink(format_line("launcher", line))
+
+    def _failsafe_for(self, name: str) -> Callable[[], str] | None:
+        module = self.graph.module_of(name)
+        if module not in ACTUATOR_MODULES:
+            return None
+        failsafe = importlib.import_module(module).failsafe
+        return lambda: failsafe(self.graph, name, self.endpoint)
 
     def start(self, timeout: float = 20.0) -> None:
         """Router first (wait until it accepts), the recorder if any (wait until ready), then every node.
@@ -220,8 +251,10 @@ class Launcher:
                     self.stop()
                     raise RuntimeError(f"the recorder did not start within {timeout} s:\n" + "\n".join(rec.tail))
         for name in self.graph.nodes_on(self.host):
-            self._spawn(name, ["-m", self.graph.module_of(name), "--config", str(self.graph_path), "--name", name,
-                               "--endpoint", self.endpoint])
+            failsafe = self._failsafe_for(name)
+            proc = self._spawn(name, ["-m", self.graph.module_of(name), "--config", str(self.graph_path), "--name",
+                                      name, "--endpoint", self.endpoint])
+            proc.failsafe = failsafe
 
     def dead(self) -> list[Proc]:
         """Processes that exited (each reported once through the sink)."""
@@ -241,6 +274,7 @@ class Launcher:
         node that waited for others (`start_after`: a simulator, a fake robot) stops after them, so
         the motor bridge's last zero command still reaches the plant or the fake OpenCR.
         """
+        self.stopping = True
         waiters = {n for n, spec in self.graph.nodes.items() if spec.params.get("start_after")}
         infra = ("router", RECORDER)
         nodes = [p for p in self.procs if p.name not in infra and p.name not in waiters]

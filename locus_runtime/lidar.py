@@ -2,11 +2,18 @@
 
 Conventions follow sensor_msgs/LaserScan: ranges along bearings CCW from the lidar's +x axis; a ray
 with no return is `inf`. The controller consumes points (x, y) in base_link, saturated at max range.
+
+A real lidar has far more beams than the controller has rays (LDS-01: 360 at 1°). The benchmark can
+simulate it so (`native_lidar` + `sense_ranges`): noise, dropped and spurious returns per native
+beam, then the min-pooling of the real driver path (`resample_scan`) down to the controller's rays.
 """
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
+from locus_runtime.config import ConfigError
 from locus_runtime.profiles import LidarConfig
 from locus_runtime.world import Worlds
 
@@ -93,28 +100,98 @@ def ranges_to_points(ranges: np.ndarray, cfg: LidarConfig) -> np.ndarray:
     return np.stack([mx + r * np.cos(bearings), my + r * np.sin(bearings)], -1)
 
 
-def scan_points(worlds: Worlds, poses: np.ndarray, cfg: LidarConfig, rng=None, env=None) -> np.ndarray:
+# The LDS-01 / HLS-LFCD2 of the paper's hardware demo (REFERENCE §1, §3): 360 beams at 1°.
+NATIVE_BEAMS = 360
+
+
+def native_lidar(cfg: LidarConfig, beams: int = NATIVE_BEAMS, noise_std: float = 0.0, dropout_rate: float = 0.0,
+                 spurious_rate: float = 0.0) -> LidarConfig:
+    """The physical lidar behind the controller's `cfg`: `beams` over the same field of view, with the
+    given range noise σ (m), and per-beam probabilities of a dropped return (inf, as an LDS reports
+    nothing) and of a spurious short return (uniform in [range_min, true range])."""
+    if beams < cfg.n_rays:
+        raise ConfigError(f"native_beams: need at least the controller's {cfg.n_rays} rays, got {beams}")
+    if not (np.isfinite(noise_std) and noise_std >= 0):
+        raise ConfigError(f"noise_std: must be a finite σ >= 0 in metres, got {noise_std}")
+    for name, rate in (("dropout_rate", dropout_rate), ("spurious_rate", spurious_rate)):
+        if not 0 <= rate < 1:
+            raise ConfigError(f"{name}: must be a probability in [0, 1), got {rate}")
+    return dataclasses.replace(cfg, n_rays=int(beams), noise_std=float(noise_std), dropout_rate=float(dropout_rate),
+                               spurious_rate=float(spurious_rate))
+
+
+def sense_ranges(worlds: Worlds, poses: np.ndarray, cfg: LidarConfig, sensor: LidarConfig | None = None,
+                 rng: np.random.Generator | None = None, env: np.ndarray | None = None,
+                 speckle_filter: bool = True) -> np.ndarray:
+    """Ranges (N, cfg.n_rays) on the controller's rays, as the robot's driver path delivers them.
+
+    Without `sensor` the controller's rays are cast directly (the paper's benchmark). With one
+    (`native_lidar`), its beams are cast and corrupted from `rng`, then min-pooled to the controller's
+    rays by `resample_scan` with its speckle filter (unless `speckle_filter` is False, to measure what
+    the filter is worth), as the robot's evaluator resamples a real LaserScan.
+    """
+    if sensor is None:
+        return cast_ranges(worlds, poses, cfg, rng, env)
+    beams = cast_ranges(worlds, poses, sensor, rng, env)
+    angles = sensor.angles()
+    inc = float(angles[1] - angles[0])
+    return resample_scan(beams, float(angles[0]), inc, sensor.range_min, sensor.max_range, cfg,
+                         speckle_filter=speckle_filter)
+
+
+def scan_points(worlds: Worlds, poses: np.ndarray, cfg: LidarConfig, rng=None, env=None,
+                sensor: LidarConfig | None = None, speckle_filter: bool = True) -> np.ndarray:
     """Points (N, R, 2) in base_link that the controller sees (ray cast, then saturate)."""
-    return ranges_to_points(cast_ranges(worlds, poses, cfg, rng, env), cfg)
+    return ranges_to_points(sense_ranges(worlds, poses, cfg, sensor, rng, env, speckle_filter), cfg)
+
+
+# A return is a speckle unless a neighbouring beam confirms it: lies no more than this much beyond it.
+SPECKLE_TOL_M = 0.05
+SPECKLE_TOL_REL = 0.05  # … plus this fraction of its range
+
+
+def despeckle(ranges: np.ndarray, wrap: bool) -> np.ndarray:
+    """Ranges (..., B) with every unconfirmed return (a *speckle*) set to inf (no return).
+
+    A return is confirmed when a neighbouring beam sees something no more than SPECKLE_TOL_M +
+    SPECKLE_TOL_REL·r beyond it. An object at least two beam spacings wide (at 1°: 1.7 cm at 0.5 m,
+    3.5 cm at 1 m) is hit by two neighbouring beams that confirm each other; an isolated short return
+    is a spurious one (dust, a reflection, a mixed pixel). Why it matters: the nearest point sets h, so one spurious
+    return at 1 cm makes h large, and the CBF condition h' ≤ (1 − α_h)h is then met by any input that
+    backs off that phantom — also at full speed into the real obstacle beside it. Min-pooling native
+    beams to the controller's rays makes this ~10× more frequent (one speckle among ~11 beams wins).
+    `wrap`: the first and last beams are neighbours (a 360° scan).
+    """
+    r = np.asarray(ranges, dtype=np.float64)
+    tol = SPECKLE_TOL_M + SPECKLE_TOL_REL * np.where(np.isfinite(r), r, 0.0)
+    pad = np.full(r.shape[:-1] + (1,), np.inf)
+    left = np.roll(r, 1, axis=-1) if wrap else np.concatenate([pad, r[..., :-1]], -1)
+    right = np.roll(r, -1, axis=-1) if wrap else np.concatenate([r[..., 1:], pad], -1)
+    confirmed = (left <= r + tol) | (right <= r + tol)
+    return np.where(confirmed, r, np.inf)
 
 
 def resample_scan(ranges, angle_min: float, angle_increment: float, range_min: float, range_max: float,
-                  cfg: LidarConfig, angle_offset: float = 0.0) -> np.ndarray:
+                  cfg: LidarConfig, angle_offset: float = 0.0, speckle_filter: bool = False) -> np.ndarray:
     """Resample a real scan (any beam count / angular range) to the controller's rays.
 
     Each controller ray takes the *nearest* valid return among the beams within half a ray
     spacing of its bearing (conservative: a thin obstacle between rays is not lost). inf, NaN and
     values outside [range_min, range_max] count as no return; a ray with none gets `inf`.
     `angle_offset` rotates the beams first (a lidar mounted with a yaw relative to its frame).
-    Returns (n_rays,) ranges in the lidar frame.
+    `speckle_filter` first drops the returns no neighbouring beam confirms (`despeckle`): what the
+    robot's evaluator and the benchmark's native-beam lidar do.
+    Returns (n_rays,) ranges in the lidar frame; a batch of scans (N, B) gives (N, n_rays).
     """
-    r = np.asarray(ranges, dtype=np.float64).ravel()
-    beam = angle_min + angle_offset + angle_increment * np.arange(r.size)
+    r = np.asarray(ranges, dtype=np.float64)
+    r = r.ravel() if r.ndim < 2 else r
+    beam = angle_min + angle_offset + angle_increment * np.arange(r.shape[-1])
     valid = np.isfinite(r) & (r >= max(range_min, cfg.range_min)) & (r <= range_max)
     r = np.where(valid, r, np.inf)
+    if speckle_filter:
+        r = despeckle(r, wrap=abs(abs(angle_increment) * r.shape[-1] - 2 * np.pi) < 1.5 * abs(angle_increment))
     targets = cfg.angles()
     spacing = np.deg2rad(cfg.fov_deg) / cfg.n_rays
     diff = np.angle(np.exp(1j * (beam[None, :] - targets[:, None])))  # n_rays, B wrapped to (-pi, pi]
     near = np.abs(diff) <= spacing / 2 + 1e-9
-    out = np.where(near, r[None, :], np.inf).min(1)
-    return out
+    return np.where(near, r[..., None, :], np.inf).min(-1)

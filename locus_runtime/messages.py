@@ -250,8 +250,9 @@ def laser_scan(t: float, ranges: np.ndarray, lidar, frame_id: str = "base_scan",
         ranges=np.asarray(ranges, dtype=np.float32), intensities=np.zeros(0, dtype=np.float32))
 
 
-def scan_ranges(msg, lidar) -> np.ndarray:
-    """LaserScan → ranges (n_rays,) on the controller's bearings (resampled if the beams differ)."""
+def scan_ranges(msg, lidar, speckle_filter: bool = False) -> np.ndarray:
+    """LaserScan → ranges (n_rays,) on the controller's bearings (resampled if the beams differ, first
+    despeckled with `speckle_filter`: `lidar.despeckle`)."""
     from locus_runtime.lidar import resample_scan  # noqa: PLC0415 - keeps the codec free of core imports
 
     ranges = np.asarray(msg.ranges, dtype=np.float64)
@@ -259,7 +260,8 @@ def scan_ranges(msg, lidar) -> np.ndarray:
     if ranges.size == lidar.n_rays and np.isclose(msg.angle_min, angles[0], atol=1e-6) and (
             lidar.n_rays < 2 or np.isclose(msg.angle_increment, angles[1] - angles[0], atol=1e-6)):
         return ranges
-    return resample_scan(ranges, msg.angle_min, msg.angle_increment, msg.range_min, msg.range_max, lidar)
+    return resample_scan(ranges, msg.angle_min, msg.angle_increment, msg.range_min, msg.range_max, lidar,
+                         speckle_filter=speckle_filter)
 
 
 def twist_stamped(t: float, v: float, omega: float, frame_id: str = "base_link"):

@@ -5,7 +5,9 @@ The base gives it: its parameters from the graph YAML validated into the node's 
 (a bad key fails naming `nodes.<name>.params.<key>`), the robot profile, a Zenoh session that is
 always closed, a liveliness token declared once the node is ready, JSON log lines on stderr,
 SIGINT/SIGTERM → clean stop, and per-topic counters of received / malformed / dropped messages.
-A malformed payload is dropped with a logged reason, never a crash.
+A malformed payload is dropped with a logged reason, never a crash. The counters go out live on
+`diagnostics` (locus_runtime/diagnostics.py): every `diagnostics.PERIOD_S` and at once when a burst
+of malformed input starts, so `locus nodes` and recordings show what a node is refusing.
 
 Time: with `use_sim_time` every node follows the simulator's published `clock` (so `--speed X`
 runs the whole graph faster than real time); otherwise wall time.
@@ -25,7 +27,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
-from locus_runtime import messages, validation
+from locus_runtime import diagnostics, messages, validation
 from locus_runtime.bus import TOPICS, Bus, RawSample
 from locus_runtime.config import ConfigError, find_config, from_dict, load_yaml, to_dict
 
@@ -233,6 +235,7 @@ class Clock:
         self.sim = use_sim_time
         self._t = 0.0
         self._started = False
+        self.updated_mono = time.monotonic()  # wall (monotonic) time of the last advance: a stalled clock shows
         self._cond = threading.Condition()
         if use_sim_time and bus is not None:
             bus.subscribe("clock", self._on_clock)
@@ -248,6 +251,8 @@ class Clock:
         """Advance sim time (the simulator's own clock, or a received `clock` sample)."""
         with self._cond:
             if t >= self._t:
+                if t > self._t:
+                    self.updated_mono = time.monotonic()
                 self._t = t
                 self._started = True
                 self._cond.notify_all()
@@ -364,10 +369,14 @@ class Node:
         self.publishers: dict = {}  # topic → Publisher, for the `sent` counts in the shutdown log
         self.inputs: dict[str, Callable[[RawSample], None]] = {}  # topic → its decode/validate/handle path
         self.malformed_log = BurstLog()
+        self.drop_report = diagnostics.Report(name, graph.robot)
+        self.report_lock = threading.Lock()  # the periodic reporter and a burst's first drop both publish
+        self.reporting = True  # until the session closes
         self.lock = threading.RLock()  # held by every handler and tick: nodes are single-threaded in effect
         endpoint = endpoint or graph.endpoint_for(graph.nodes[name].host or None)
         self.bus = Bus(graph.robot, endpoint, config_file=graph.bus.client_config)
         self.clock = Clock(self.bus, graph.use_sim_time)
+        self.pub_diagnostics = self.bus.publisher("diagnostics")
 
     # ---- logging ----
 
@@ -410,6 +419,8 @@ class Node:
                 reason = "rejected"
                 validation.check(msg, limits, self.clock.now() if self.clock.started else None)
                 with self.lock:
+                    if self.stop_event.is_set():  # teardown's last words (a zero command) stay the last
+                        return
                     handler(msg, raw)
             except (messages.DecodeError, ValueError) as exc:
                 self.malformed(topic, getattr(exc, "reason", reason), exc)
@@ -428,6 +439,23 @@ class Node:
         if previous is not None:
             self.log("malformed", level="warn", topic=topic, reason=reason, detail=str(exc)[:300],
                      previous_burst=previous, total=self.counters.snapshot()[topic]["malformed"])
+            self.publish_diagnostics()
+
+    def publish_diagnostics(self) -> None:
+        """This node's counters on `diagnostics` (a DiagnosticArray with one status, diagnostics.Report)."""
+        with self.report_lock:
+            if not self.reporting:
+                return
+            self.pub_diagnostics.put(self.drop_report.message(self.clock.now(), self.counters.snapshot()))
+
+    def _report_periodically(self) -> None:
+        """Wall-time reports, whatever the sim clock does (a paused clock must not hide a flood of garbage)."""
+        while not self.stop_event.wait(diagnostics.PERIOD_S):
+            try:
+                self.publish_diagnostics()
+            except Exception as exc:  # noqa: BLE001 - a failed report must not end the reports
+                if not self.stop_event.is_set():
+                    self.log("diagnostics_error", level="error", reason=f"{type(exc).__name__}: {exc}"[:300])
 
     def wait_for_nodes(self, names, timeout_s: float, key: str = "start_after") -> bool:
         """Block until every node in `names` holds its liveliness token; False if stopped first.
@@ -470,15 +498,21 @@ class Node:
             self.setup()
             self.bus.declare_node(self.name)
             self.log("ready", robot=self.graph.robot, sim_time=self.graph.use_sim_time)
+            reporter = threading.Thread(target=self._report_periodically, name="diagnostics", daemon=True)
+            reporter.start()
             self.spin()
             return 0
         except ConfigError as exc:
             self.log("config_error", level="error", reason=str(exc))
             return 2
         finally:
+            self.stop_event.set()  # ends the diagnostics reporter
             try:
-                self.teardown()
+                with self.lock:  # after any handler in flight; none runs after it (stop_event is set)
+                    self.teardown()
             finally:
+                with self.report_lock:
+                    self.reporting = False
                 self.bus.close()
                 self.log("shutdown", counters=self.counters.snapshot(),
                          sent={t: p.sent for t, p in self.publishers.items()}, session_closed=self.bus.closed)

@@ -5,46 +5,137 @@ Each update turns the tick deltas into wheel speeds, wheel speeds into (v, ω) w
 heading first), and composes the exact constant-input arc (`dynamics.step`) — the same kinematics
 the simulator and the lookahead use. Tick deltas are taken modulo 2^32, so the OpenCR's int32
 present_position wrapping at ±2^31 costs nothing (and an already unwrapped count works as well).
+
+Absurd readings are refused, not integrated: `update` raises `validation.Invalid` (Node.subscribe
+counts its reason and drops the sample) and the estimator keeps its state, so the next good reading
+continues from the last good one and no tick is lost. Reasons:
+- `stamp_repeated` (dt = 0: no rate can be formed), `stamp_backwards` (dt < 0);
+- `stamp_jump`: more than `max_gap_s` after the last good reading. A stamp far in the future would
+  otherwise become the reference, and every real reading after it would be "backwards" until the
+  clock caught up (the node's own check only refuses stamps a minute off its clock);
+- `tick_jump`: a wheel turning faster than `wheel_speed_limit` over the interval (`for_profile`:
+  `TICK_SPEED_FACTOR` × the fastest wheel speed the profile's commands ask for, plus `TICK_SLACK`).
+  The motors cannot do that: the bridge clips every command to the profile, and the TurtleBot's
+  XL430s saturate near their no-load speed anyway. The factor 3 leaves room for what makes a real
+  reading look fast without being wrong: the stamp is the host's read time, not the encoder's, so
+  USB/serial latency jitter can shrink the measured interval to a third of the true one at 20 Hz,
+  and a pushed or coasting robot can briefly exceed its commanded speed. A reset board (ticks back
+  to 0) or a corrupted count is far beyond it.
+A legitimate discontinuity (a driver reconnecting after a stall, a restarted clock or board) would
+otherwise be refused forever, so `resync_after` consecutive refused readings that are consistent
+among themselves become the new reference: the pose is kept, the gap integrated if its ticks are
+plausible over its duration (a stall), skipped otherwise (a reset). One hostile sample cannot do that.
 """
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 
 from locus_runtime.dynamics import body_twist, step
 from locus_runtime.opencr import tick_delta
+from locus_runtime.validation import Invalid
+
+TICK_SPEED_FACTOR = 3.0  # refuse readings implying a wheel this many times faster than the profile drives it
+TICK_SLACK = 2  # ticks: each reading's quantisation, so a tiny interval with one tick of jitter passes
+MAX_GAP_S = 0.5  # wheel_state comes at >= 20 Hz (OpenCR) or every plant step (sim)
+RESYNC_AFTER = 5  # consistent refused readings that become the new reference (0.25 s at 20 Hz)
 
 
 def wrap(angle: float) -> float:
     return math.atan2(math.sin(angle), math.cos(angle))
 
 
+def max_wheel_speed(profile) -> float:
+    """The fastest a wheel turns under the profile's commands (rad/s): full speed while turning at full rate."""
+    v = max(abs(profile.v_min), abs(profile.v_max))
+    return (v + profile.omega_max * profile.wheel_separation / 2) / profile.wheel_radius
+
+
+class Reading(NamedTuple):
+    t: float
+    left: int
+    right: int
+    imu_yaw: float | None
+
+
 class WheelOdometry:
     def __init__(self, wheel_radius: float, separation: float, ticks_per_rev: int = 4096,
-                 pose: tuple[float, float, float] = (0.0, 0.0, 0.0)):
+                 pose: tuple[float, float, float] = (0.0, 0.0, 0.0), wheel_speed_limit: float = math.inf,
+                 max_gap_s: float = MAX_GAP_S, resync_after: int = RESYNC_AFTER):
         self.wheel_radius = wheel_radius
         self.separation = separation
         self.rad_per_tick = 2 * math.pi / ticks_per_rev
+        self.wheel_speed_limit = wheel_speed_limit
+        self.max_gap_s = max_gap_s
+        self.resync_after = resync_after
         self.pose = np.asarray(pose, dtype=np.float64)
         self.twist = np.zeros(2)
-        self._last: tuple[float, int, int, float | None] | None = None
+        self.resyncs = 0  # how often a run of refused readings became the reference
+        self.last: Reading | None = None  # the last good reading: the reference of the next
+        self._refused: list[Reading] = []  # consecutive refused readings, each consistent with the one before
 
-    def update(self, t: float, left_ticks: int, right_ticks: int, imu_yaw: float | None = None) -> np.ndarray:
-        """Integrate to time t; returns the pose (x, y, θ) in the odom frame."""
-        if self._last is None:
-            self._last = (t, left_ticks, right_ticks, imu_yaw)
-            return self.pose
-        t0, l0, r0, yaw0 = self._last
-        dt = t - t0
-        if dt <= 0:
-            return self.pose
-        wheels = np.array([tick_delta(l0, left_ticks), tick_delta(r0, right_ticks)], dtype=np.float64) \
+    @classmethod
+    def for_profile(cls, profile, ticks_per_rev: int = 4096, pose: tuple[float, float, float] = (0.0, 0.0, 0.0),
+                    **kw) -> "WheelOdometry":
+        """Odometry of the profile's wheels, refusing tick jumps beyond TICK_SPEED_FACTOR × its fastest wheel."""
+        return cls(profile.wheel_radius, profile.wheel_separation, ticks_per_rev, pose,
+                   wheel_speed_limit=TICK_SPEED_FACTOR * max_wheel_speed(profile), **kw)
+
+    def problem(self, a: Reading, b: Reading, gap_ok: bool = False) -> Invalid | None:
+        """Why reading b cannot follow reading a (None: it can). `gap_ok`: any positive interval will do."""
+        dt = b.t - a.t
+        if dt == 0:
+            return Invalid("stamp_repeated", f"stamp {b.t:.6f} s repeats the previous reading's")
+        if dt < 0:
+            return Invalid("stamp_backwards", f"stamp {-dt:.3g} s before the previous reading's")
+        if dt > self.max_gap_s and not gap_ok:
+            return Invalid("stamp_jump", f"stamp {dt:.3g} s after the previous reading's (limit {self.max_gap_s:g} s)")
+        ticks = max(abs(tick_delta(a.left, b.left)), abs(tick_delta(a.right, b.right)))
+        allowed = self.wheel_speed_limit * dt / self.rad_per_tick + TICK_SLACK
+        if ticks > allowed:
+            return Invalid("tick_jump", f"{ticks} ticks in {dt:.3g} s: {ticks * self.rad_per_tick / dt:.3g} rad/s "
+                                        f"> {self.wheel_speed_limit:.3g} rad/s")
+        return None
+
+    def _integrate(self, a: Reading, b: Reading) -> None:
+        dt = b.t - a.t
+        wheels = np.array([tick_delta(a.left, b.left), tick_delta(a.right, b.right)], dtype=np.float64) \
             * self.rad_per_tick / dt
         twist = body_twist(wheels, self.wheel_radius, self.separation)
-        if imu_yaw is not None and yaw0 is not None:
-            twist[1] = wrap(imu_yaw - yaw0) / dt
+        if b.imu_yaw is not None and a.imu_yaw is not None:
+            twist[1] = wrap(b.imu_yaw - a.imu_yaw) / dt
         self.pose = step(self.pose[None], twist[None], dt)[0]
         self.twist = twist
-        self._last = (t, left_ticks, right_ticks, imu_yaw)
+
+    def update(self, t: float, left_ticks: int, right_ticks: int, imu_yaw: float | None = None) -> np.ndarray:
+        """Integrate to time t; returns the pose (x, y, θ) in the odom frame. Raises validation.Invalid for an
+        absurd reading (see the module docstring), leaving the state as it was."""
+        reading = Reading(float(t), int(left_ticks), int(right_ticks), imu_yaw)
+        if self.last is None:
+            self.last = reading
+            return self.pose
+        refusal = self.problem(self.last, reading)
+        if refusal is None:
+            self._integrate(self.last, reading)
+            self.last, self._refused = reading, []
+            return self.pose
+        if self._refused and self.problem(self._refused[-1], reading) is None:
+            self._refused.append(reading)
+        else:
+            self._refused = [reading]
+        if len(self._refused) < self.resync_after:
+            raise refusal
+        self._resync()
         return self.pose
+
+    def _resync(self) -> None:
+        """The consistent run of refused readings becomes the reference (module docstring)."""
+        run, self._refused = self._refused, []
+        if self.problem(self.last, run[0], gap_ok=True) is None:
+            self._integrate(self.last, run[0])
+        for a, b in zip(run, run[1:]):
+            self._integrate(a, b)
+        self.last = run[-1]
+        self.resyncs += 1

@@ -186,3 +186,31 @@ class OpenCRBackend:
         raise LinkError(f"no valid answer from ID {self.p.device_id} after {self.p.retries + 1} tries")
 
 
+
+
+def write_stop(port: str, baud: int, device_id: int, tries: int = 3) -> None:
+    """Zero velocity, then torque off, on a board whose bridge is gone (the launcher's failsafe).
+
+    Opens the port afresh: the dead bridge's descriptor died with it. RuntimeError if the board
+    never acknowledged the zero (unplugged, or another process still owns the link)."""
+    import dynamixel_sdk  # noqa: PLC0415
+    import serial  # noqa: PLC0415
+
+    handler = dynamixel_sdk.PortHandler(port)
+    try:
+        opened = handler.setBaudRate(baud)  # opens the port
+    except (OSError, serial.SerialException) as exc:
+        raise RuntimeError(f"{port}: cannot open: {exc}") from exc
+    if not opened:
+        raise RuntimeError(f"{port}: cannot open at {baud} baud")
+    packets = dynamixel_sdk.PacketHandler(2.0)
+    try:
+        for addr, data in ((oc.CMD_VELOCITY, oc.ZERO_CMD), (oc.TORQUE_ENABLE, b"\x00")):
+            for _ in range(tries):
+                result, _error = packets.writeTxRx(handler, device_id, addr, len(data), list(data))
+                if result == dynamixel_sdk.COMM_SUCCESS:
+                    break
+            else:
+                raise RuntimeError(f"{port}: the OpenCR did not acknowledge address {addr}")
+    finally:
+        handler.closePort()

@@ -118,3 +118,74 @@ def bar_chart(path: Path, summaries: dict) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+MODE_NAMES = {0: "goal-seeking", 1: "exploratory", 2: "fail-safe"}
+
+
+class Timeline:
+    """What the time plot shows, gathered from decoded bus messages by their header stamps (the graph's
+    clock): h and V (`certificates`), the mode and the command v / ω (`mode`), the true clearance
+    (`sim_status`, simulation only). `add` ignores other topics."""
+
+    def __init__(self):
+        self.cert: list[tuple[float, float, float]] = []  # t, h, V
+        self.mode: list[tuple[float, int, float, float]] = []  # t, mode, v, ω
+        self.clearance: list[tuple[float, float]] = []  # t, clearance
+
+    def add(self, topic: str, msg) -> None:
+        stamp = getattr(msg, "header", None)
+        if stamp is None:
+            return
+        t = stamp.stamp.sec + stamp.stamp.nanosec * 1e-9
+        if topic == "certificates":
+            self.cert.append((t, float(msg.h), float(msg.v)))
+        elif topic == "mode":
+            self.mode.append((t, int(msg.mode), float(msg.command_v), float(msg.command_omega)))
+        elif topic == "sim_status":
+            self.clearance.append((t, float(msg.clearance)))
+
+    def __len__(self) -> int:
+        return len(self.cert) + len(self.mode) + len(self.clearance)
+
+
+def time_plot(path: Path, timeline: Timeline, title: str, clearance_floor: float | None = None) -> None:
+    """h, V, the mode, the command (v, ω) and the clearance against time, one panel each, shared t axis."""
+    fig, axes = plt.subplots(5, 1, figsize=(7, 9), sharex=True)
+    ax_h, ax_v, ax_mode, ax_cmd, ax_clr = axes
+    t0 = min([rows[0][0] for rows in (timeline.cert, timeline.mode, timeline.clearance) if rows], default=0.0)
+    if timeline.cert:
+        c = np.asarray(timeline.cert)
+        ax_h.plot(c[:, 0] - t0, c[:, 1], color="tab:red", lw=1.2)
+        ax_v.plot(c[:, 0] - t0, c[:, 2], color="tab:blue", lw=1.2)
+    ax_h.axhline(0.0, color="0.3", ls="--", lw=0.8)
+    ax_h.set_ylabel("h (≤ 0 safe)")
+    ax_v.set_ylabel("V")
+    if timeline.mode:
+        md = np.asarray(timeline.mode)
+        ax_mode.step(md[:, 0] - t0, md[:, 1], where="post", color="tab:orange", lw=1.2)
+        ax_cmd.plot(md[:, 0] - t0, md[:, 2], color="tab:green", lw=1.2, label="v (m/s)")
+        ax_cmd.plot(md[:, 0] - t0, md[:, 3], color="tab:purple", lw=1.2, label="ω (rad/s)")
+        ax_cmd.legend(loc="upper right", fontsize=7)
+    ax_mode.set_yticks(list(MODE_NAMES), list(MODE_NAMES.values()), fontsize=7)
+    ax_mode.set_ylim(-0.3, 2.3)
+    ax_mode.set_ylabel("mode")
+    ax_cmd.set_ylabel("command")
+    if timeline.clearance:
+        cl = np.asarray(timeline.clearance)
+        ax_clr.plot(cl[:, 0] - t0, cl[:, 1], color="0.2", lw=1.2)
+    else:
+        ax_clr.text(0.5, 0.5, "no clearance (not simulated)", ha="center", va="center", transform=ax_clr.transAxes,
+                    fontsize=8, color="0.4")
+    if clearance_floor is not None:
+        ax_clr.axhline(clearance_floor, color="tab:red", ls="--", lw=0.8, label="collision")
+        ax_clr.legend(loc="upper right", fontsize=7)
+    ax_clr.set_ylabel("clearance (m)")
+    ax_clr.set_xlabel("time (s)")
+    for ax in axes:
+        ax.grid(alpha=0.3)
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

@@ -33,16 +33,17 @@ DEFAULT_HOSTS = ("localhost", "127.0.0.1")
 
 # Topics each node module may put (docs/runtime.md's key table); a backend's optional topics included.
 PUBLISHES: dict[str, tuple[str, ...]] = {
-    "nodes.sim_world": ("clock", "ground_truth", "wheel_state", "imu", "sim_status"),
+    "nodes.sim_world": ("clock", "ground_truth", "wheel_state", "imu", "sim_status", "tf"),
     "nodes.fake_turtlebot": ("ground_truth", "sim_status"),
-    "nodes.lidar_sim": ("scan",),
-    "nodes.lds_driver": ("scan", "faults"),
-    "nodes.odometry": ("odom", "goal_relative"),
+    "nodes.lidar_sim": ("scan", "tf_static"),
+    "nodes.lds_driver": ("scan", "faults", "tf_static"),
+    "nodes.odometry": ("odom", "goal_relative", "tf"),
     "nodes.certificate_evaluator": ("certificates",),
     "nodes.supervisor": ("cmd_vel", "mode"),
     "nodes.motor_bridge": ("wheel_cmd", "wheel_state", "imu", "battery", "faults"),
     "nodes.fault_monitor": ("faults", "estop", "estop_state"),
 }
+EVERY_NODE_PUBLISHES = ("diagnostics",)  # the Node base's own topic (its input counters), whatever the module
 READ_MESSAGES = ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query", "query", "reply"]
 
 
@@ -211,9 +212,9 @@ def router_overrides(directory: str | Path, graph) -> dict:
 
 
 def publishers(graph) -> dict[str, tuple[str, ...]]:
-    """identity → topics it may put: each node its module's topics, the operator goal and estop, the
-    recorder none (it only announces itself: sim_world waits for its liveliness token)."""
-    out = {name: PUBLISHES.get(graph.module_of(name), ()) for name in graph.nodes}
+    """identity → topics it may put: each node its module's topics and `diagnostics`, the operator goal and
+    estop, the recorder none (it only announces itself: sim_world waits for its liveliness token)."""
+    out = {name: (*PUBLISHES.get(graph.module_of(name), ()), *EVERY_NODE_PUBLISHES) for name in graph.nodes}
     out[OPERATOR] = OPERATOR_TOPICS
     out.setdefault(RECORDER, ())
     return out

@@ -21,6 +21,7 @@ from locus_runtime import security
 from locus_runtime.bus import Bus
 from locus_runtime.launcher import Launcher
 from locus_runtime.node import GraphConfig
+from locus_runtime.plots import Timeline
 
 
 def state_dir() -> Path:
@@ -59,11 +60,13 @@ class SimOutcome:
     exit_codes: dict[str, int] = field(default_factory=dict)
     trajectory: list[list[float]] = field(default_factory=list)  # [t, x, y, θ, mode]
     node_counters: dict[str, dict] = field(default_factory=dict)  # node → its shutdown log's received / sent
+    timeline: object = None  # plots.Timeline: h, V, mode, command, clearance against time (the time plot)
 
     def summary(self) -> dict:
         out = asdict(self)
         out.pop("trajectory")
         out.pop("node_counters")
+        out.pop("timeline")
         return out
 
 
@@ -77,6 +80,7 @@ class _Watch:
         self.mode_name = "-"
         self.switches = 0
         self.trajectory: list[list[float]] = []
+        self.timeline = Timeline()
 
     def on_status(self, raw) -> None:
         try:
@@ -86,6 +90,7 @@ class _Watch:
         with self.lock:
             self.status = s
             self.trajectory.append([s.sim_time, s.x, s.y, s.theta, self.mode])
+            self.timeline.add("sim_status", s)
 
     def on_mode(self, raw) -> None:
         try:
@@ -95,6 +100,15 @@ class _Watch:
         with self.lock:
             self.mode, self.mode_name = int(msg.mode), msg.mode_name
             self.switches += int(msg.switched)
+            self.timeline.add("mode", msg)
+
+    def on_cert(self, raw) -> None:
+        try:
+            msg = raw.decode("locus_msgs/msg/CertificateState")
+        except ValueError:
+            return
+        with self.lock:
+            self.timeline.add("certificates", msg)
 
 
 def status_line(watch: _Watch) -> str:
@@ -111,13 +125,15 @@ def status_line(watch: _Watch) -> str:
 def run_sim(graph: GraphConfig, timeout_s: float, run_dir: str | Path, sink: Callable[[str], None] | None = None,
             on_status: Callable[[str], None] | None = None, startup_s: float = 60.0,
             status_every_s: float = 0.25, record: str | Path | None = None,
-            on_end: Callable[[str], None] | None = None, secure: str | Path | None = None) -> SimOutcome:
+            on_end: Callable[[str], None] | None = None, secure: str | Path | None = None,
+            on_start: Callable[[Launcher], None] | None = None) -> SimOutcome:
     """Launch `graph`, wait for goal / collision / `timeout_s` of sim time, stop every process.
 
     With `record`, the whole bus is recorded to that MCAP file (the launcher's recorder process).
     `on_end(reason)` is called once the outcome is decided, before the processes are stopped (whose
     shutdown, e.g. the fault monitor seeing its peers leave, is then no news). `secure`: a `locus certs
-    init` folder (mTLS + access control); this watcher then connects as the read-only `observer`."""
+    init` folder (mTLS + access control); this watcher then connects as the read-only `observer`.
+    `on_start(launcher)` runs once the graph is up (e.g. `locus sim --view` starts the viewer there)."""
     from locus_runtime.world import load_scenario  # noqa: PLC0415
 
     scenario = load_scenario(graph.scenario)
@@ -129,11 +145,14 @@ def run_sim(graph: GraphConfig, timeout_s: float, run_dir: str | Path, sink: Cal
     launcher.start()
     try:
         write_endpoint(graph.robot, launcher.endpoint)
+        if on_start is not None:
+            on_start(launcher)
         wall_limit = startup_s + timeout_s / graph.speed * 3 + 10
         identity = security.client_overrides(secure, security.OBSERVER) if secure else None
         with Bus(graph.robot, launcher.endpoint, overrides=identity) as bus:
             bus.subscribe("sim_status", watch.on_status)
             bus.subscribe("mode", watch.on_mode)
+            bus.subscribe("certificates", watch.on_cert)
             next_print = 0.0
             while True:
                 time.sleep(0.02)
@@ -178,7 +197,7 @@ def run_sim(graph: GraphConfig, timeout_s: float, run_dir: str | Path, sink: Cal
         min_clearance_m=float(s.min_clearance) if s is not None else float("nan"),
         mode_switches=int(switches), sim_time_s=float(s.sim_time) if s is not None else 0.0,
         scenario=scenario.name, profile=graph.profile, wall_s=time.monotonic() - wall0, end_reason=end_reason,
-        dead_nodes=dead, exit_codes=codes, trajectory=traj, node_counters=counters)
+        dead_nodes=dead, exit_codes=codes, trajectory=traj, node_counters=counters, timeline=watch.timeline)
 
 
 def shutdown_records(launcher: Launcher) -> dict[str, dict]:

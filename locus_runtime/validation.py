@@ -5,14 +5,17 @@ send NaN poses, a LaserScan whose ranges do not match its angles, certificates f
 candidate grid, a 1e30 m/s command, or a stamp from 1970. `check(msg, limits, now)` raises
 `Invalid(reason, detail)` for those; `Node.subscribe` counts the reason per topic and drops the
 sample. Reasons: `non_finite`, `bad_size`, `out_of_range`, `bad_stamp` (the node adds
-`undecodable`, `wrong_type` and `rejected`, a handler's own ValueError).
+`undecodable`, `wrong_type` and `rejected`, a handler's own ValueError; a handler that raises
+Invalid names its own, e.g. odometry.py's `tick_jump`, `stamp_backwards`). `locus nodes` and the
+`diagnostics` topic show them per node and topic.
 
 Stamps are checked against the node's clock only on the data path (sensors, odometry, certificates,
-commands): operator inputs (`goal`, `estop`) come from tools whose clock may be wall time while the
-graph runs on sim time, so only their form is checked. A stamp far in the future is always refused
-(it would stall odometry and certificate matching until the clock caught up); one far in the past
-only on sim time, whose clock is the graph's own: on wall time a replayed bag or a test stamps on
-its own timeline, and the motor bridge matches each command to a held certificate anyway. Pure: no I/O.
+commands): operator inputs (`goal`, `estop`) and `diagnostics` come from tools whose clock may be
+wall time while the graph runs on sim time, so only their form is checked. A stamp far in the future
+is always refused (it would stall odometry and certificate matching until the clock caught up); one
+far in the past only on sim time, whose clock is the graph's own: on wall time a replayed bag or a
+test stamps on its own timeline, and the motor bridge matches each command to a held certificate
+anyway. Pure: no I/O.
 """
 from __future__ import annotations
 
@@ -30,6 +33,9 @@ MAX_BEAMS = 100_000
 MAX_CANDIDATES = 100_000
 MAX_TICKS = 2 ** 53  # |encoder ticks|: beyond this a float64 pose update is meaningless
 MAX_STRING = 4096
+MAX_STATUSES = 1000  # a DiagnosticArray: LOCUS sends one status per node, an aggregator a few hundred
+MAX_KEY_VALUES = 10_000  # per DiagnosticStatus
+DIAGNOSTIC_LEVELS = (0, 1, 2, 3)  # OK, WARN, ERROR, STALE
 
 
 class Invalid(ValueError):
@@ -169,9 +175,34 @@ def _imu(msg) -> None:
     _finite("imu", av.x, av.y, av.z, la.x, la.y, la.z)
 
 
+def _diagnostics(msg) -> None:
+    if len(msg.status) > MAX_STATUSES:
+        raise Invalid("bad_size", f"{len(msg.status)} statuses > {MAX_STATUSES}")
+    for status in msg.status:
+        if status.level not in DIAGNOSTIC_LEVELS:
+            raise Invalid("out_of_range", f"diagnostic level {status.level} is not OK, WARN, ERROR or STALE")
+        if len(status.values) > MAX_KEY_VALUES:
+            raise Invalid("bad_size", f"{len(status.values)} key/value pairs > {MAX_KEY_VALUES}")
+        _strings(name=status.name, message=status.message, hardware_id=status.hardware_id)
+        for pair in status.values:
+            _strings(key=pair.key, value=pair.value)
+
+
 def _goal_relative(msg) -> None:
     _bounded("goal", MAX_POSITION_M, msg.x, msg.y, msg.range, msg.goal_x, msg.goal_y)
     _finite("goal bearing", msg.bearing)
+
+
+def _tf(msg, limits: Limits, now: float | None) -> None:
+    """tf / tf_static: every transform a finite rotation and translation between named frames."""
+    if len(msg.transforms) > MAX_CANDIDATES:
+        raise Invalid("bad_size", f"{len(msg.transforms)} transforms")
+    for i, tf in enumerate(msg.transforms):
+        _strings(frame_id=tf.header.frame_id, child_frame_id=tf.child_frame_id)
+        _stamp(tf.header.stamp, None, limits)
+        tr = tf.transform.translation
+        _bounded(f"transforms[{i}].translation", MAX_POSITION_M, tr.x, tr.y, tr.z)
+        _quaternion(f"transforms[{i}].rotation", tf.transform.rotation)
 
 
 # type → (content check (msg, limits, now), whether its header stamp must be near the node's clock)
@@ -186,6 +217,8 @@ CHECKS: dict[str, tuple[Callable, bool]] = {
     "geometry_msgs/msg/TwistStamped": (lambda msg, lim, now: _twist("twist", msg.twist), True),
     "geometry_msgs/msg/PoseStamped": (lambda msg, lim, now: _pose("pose", msg.pose, rotation=False), False),
     "locus_msgs/msg/EStop": (lambda msg, lim, now: _strings(reason=msg.reason), False),
+    "tf2_msgs/msg/TFMessage": (_tf, False),
+    "diagnostic_msgs/msg/DiagnosticArray": (lambda msg, lim, now: _diagnostics(msg), False),
 }
 
 

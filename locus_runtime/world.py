@@ -128,13 +128,58 @@ def _motion_offset(motion: MotionSpec, ref: np.ndarray, t: float) -> np.ndarray:
     return loop[i] + frac * (loop[i + 1] - loop[i]) - ref
 
 
+@dataclass(frozen=True)
+class ThrownObstacle:
+    """A circle thrown into the robot's path mid-episode, as in the paper's hardware demo.
+
+    At a time drawn uniformly in `window` (s) it appears `lateral` m to one side (random) of the point
+    `ahead` m in front of the robot, flies across the robot's heading at `speed` m/s and lands there,
+    where it stays. A robot closer to its goal than `ahead + radius + goal_tolerance` at that time
+    gets no throw: the obstacle must not land on the goal.
+    """
+
+    radius: float
+    ahead: float
+    lateral: float
+    speed: float
+    window: tuple[float, float]
+
+    def __post_init__(self):
+        for key in ("radius", "ahead", "lateral", "speed"):
+            if not getattr(self, key) > 0:
+                raise ConfigError(f"thrown obstacle {key}: must be positive, got {getattr(self, key)}")
+        if not 0 <= self.window[0] <= self.window[1]:
+            raise ConfigError(f"thrown obstacle window: need 0 <= start <= end, got {self.window}")
+        if self.ahead <= self.radius:
+            raise ConfigError("thrown obstacle ahead: must exceed its radius (it may not land on the robot)")
+
+    @classmethod
+    def for_world(cls, world: WorldConfig, v_max: float) -> "ThrownObstacle":
+        """Scaled to a profile's world: a third of the smallest box side, a quarter of the room's
+        half-width ahead, thrown in from 0.8 of that, landing when a robot at top speed would be halfway
+        there, at a time within the first half of the time to cross the half-room at top speed."""
+        ahead = world.room_half / 4
+        flight = 0.5 * ahead / v_max
+        crossing = world.room_half / v_max
+        return cls(radius=world.box_side[0] / 3, ahead=ahead, lateral=0.8 * ahead, speed=0.8 * ahead / flight,
+                   window=(0.1 * crossing, 0.5 * crossing))
+
+    def launch(self, poses: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, float]:
+        """Start points (E, 2) and velocities (E, 2) for robots at `poses` (E, 3), and the flight time (s)."""
+        heading = np.stack([np.cos(poses[:, 2]), np.sin(poses[:, 2])], -1)
+        side = rng.choice([-1.0, 1.0], len(poses))[:, None] * np.stack([-heading[:, 1], heading[:, 0]], -1)
+        land = poses[:, :2] + self.ahead * heading
+        return land + self.lateral * side, -self.speed * side, self.lateral / self.speed
+
+
 class Worlds:
     """N worlds as padded arrays: segments (N, S, 4) of polygon edges and circles (N, C, 3).
 
-    Padding rows have `seg_poly == -1` / radius 0 and are masked out everywhere.
+    Padding rows have `seg_poly == -1` / radius 0 and are masked out everywhere. With `throw_slot`
+    the last circle column of every world is kept for a `ThrownObstacle` (absent until `throw`).
     """
 
-    def __init__(self, scenarios: list[Scenario]):
+    def __init__(self, scenarios: list[Scenario], throw_slot: bool = False):
         self.scenarios = list(scenarios)
         n = len(self.scenarios)
         polys, circles = [], []
@@ -143,7 +188,7 @@ class Worlds:
             polys.append([o for o in obs if o.type != "circle"])
             circles.append([o for o in obs if o.type == "circle"])
         n_seg = max([sum(len(p.outline()) for p in ps) for ps in polys] + [1])
-        n_circ = max([len(cs) for cs in circles] + [1])
+        n_circ = max([len(cs) for cs in circles] + [1]) + int(throw_slot)
         self.segments = np.zeros((n, n_seg, 4))
         self.seg_poly = np.full((n, n_seg), -1, dtype=np.int64)
         self.circles = np.zeros((n, n_circ, 3))
@@ -170,13 +215,26 @@ class Worlds:
         self._base_circles = self.circles.copy()
         self.starts = np.array([sc.start for sc in self.scenarios], dtype=np.float64).reshape(n, 3)
         self.goals = np.array([sc.goal for sc in self.scenarios], dtype=np.float64).reshape(n, 2)
+        self.throw_slot = throw_slot
+        self.thrown = np.zeros(n, dtype=bool)  # a thrown obstacle is in this world
+        self._throw = np.zeros((n, 7))  # start x, y, velocity x, y, radius, t0, flight time
+
+    def throw(self, env: np.ndarray, start: np.ndarray, velocity: np.ndarray, radius: float, t0: float,
+              flight: float) -> None:
+        """Throw a circle into worlds `env`: from `start` (E, 2) at time t0 with `velocity` (E, 2) for `flight` s."""
+        if not self.throw_slot:
+            raise ValueError("these worlds have no throw slot (Worlds(..., throw_slot=True))")
+        env = np.asarray(env, dtype=np.int64)
+        self._throw[env] = np.column_stack([start, velocity, np.full(len(env), radius), np.full(len(env), t0),
+                                            np.full(len(env), flight)])
+        self.thrown[env] = True
 
     def __len__(self) -> int:
         return len(self.scenarios)
 
     @property
     def has_motion(self) -> bool:
-        return bool(self._moving)
+        return bool(self._moving) or self.throw_slot
 
     def set_time(self, t: float) -> None:
         """Move dynamic obstacles to where they are at time t (s)."""
@@ -186,9 +244,14 @@ class Worlds:
                 self.segments[e, rows] = self._base_segments[e, rows] + np.tile(off, 2)
             else:
                 self.circles[e, rows, :2] = self._base_circles[e, rows, :2] + off
+        if self.throw_slot:
+            th = self._throw
+            flown = np.clip(t - th[:, 5], 0.0, th[:, 6])[:, None]
+            self.circles[:, -1, :2] = th[:, :2] + flown * th[:, 2:4]
+            self.circles[:, -1, 2] = np.where(self.thrown & (t >= th[:, 5]), th[:, 4], 0.0)
 
     def subset(self, idx: np.ndarray) -> "Worlds":
-        return Worlds([self.scenarios[i] for i in np.asarray(idx)])
+        return Worlds([self.scenarios[i] for i in np.asarray(idx)], self.throw_slot)
 
     # ---- geometry queries, batched: env axis first, then any number of query points ----
 

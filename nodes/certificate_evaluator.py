@@ -38,6 +38,9 @@ class Params:
     compensate_stale: bool = True  # re-express a re-used scan with the odometry since it was taken
     odom_history_s: float = 2.0  # odometry kept to look up a scan's pose; must cover max_scan_age_s
     max_odom_gap_s: float = 0.2  # no pose interpolated across a longer gap between odometry samples
+    # a scan with more beams than the controller has rays is despeckled before min-pooling (lidar.despeckle),
+    # as the benchmark's native-beam lidar is: one spurious short return would otherwise set h
+    speckle_filter: bool = True
 
     def __post_init__(self):
         if self.max_odom_gap_s <= 0:
@@ -88,7 +91,8 @@ class CertificateEvaluator(Node):
         self.log("checkpoint", path=str(path), profile=self.meta.get("profile"))
 
     def on_scan(self, msg, raw) -> None:
-        ranges = m.scan_ranges(msg, self.profile.lidar)  # Node.subscribe validated it (no NaN, sizes agree)
+        # Node.subscribe validated it (no NaN, sizes agree)
+        ranges = m.scan_ranges(msg, self.profile.lidar, speckle_filter=self.params.speckle_filter)
         self.points = ranges_to_points(ranges, self.profile.lidar)
         self.scan_t = m.stamp_seconds(msg.header.stamp)
         self.scan_pose_t = scan_pose_time(self.scan_t, msg.time_increment, len(msg.ranges))

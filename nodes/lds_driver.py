@@ -8,6 +8,8 @@ later), to vanish, to error and to go silent: each is logged and raised as a `Fa
 `stall_timeout_s`), the port is reopened with exponential backoff, and the faults are cleared by
 the next published scan. A reopen discards the revolution in progress, so nothing stale or partial
 is ever passed on. The LDS-01's motor is started (`b`) on every open and stopped (`e`) on close.
+The node owns the lidar's mount: it re-publishes `tf_static` (base_footprint → base_link →
+`frame_id`, from the profile's `lidar.mount`) every second (locus_runtime/tf.py).
 """
 from __future__ import annotations
 
@@ -22,6 +24,7 @@ import serial
 
 from locus_runtime import lds
 from locus_runtime import messages as m
+from locus_runtime import tf
 from locus_runtime.config import ConfigError
 from locus_runtime.node import Node
 
@@ -53,12 +56,14 @@ def laser_scan(scan: lds.LdsScan, frame_id: str):
 
 class LdsDriver(Node):
     Params = Params
+    rate_hz = 1.0 / tf.STATIC_PERIOD_S  # tick: tf_static
 
     def setup(self) -> None:
         self.model = lds.get_model(self.params.model)
         self.baud = self.params.baud or self.model.baud
         self.parser = lds.make_parser(self.model.name)
         self.pub_scan = self.publisher("scan")
+        self.pub_static = self.publisher("tf_static")
         self.pub_fault = self.publisher("faults", block=True)
         self.pub_fault.wait_matched(1.0)  # a put before the route to a listener exists is lost
         self.faults: dict[str, str] = {}  # active code → message
@@ -135,6 +140,9 @@ class LdsDriver(Node):
         self.publish_t.append(read_t)
         if self.faults:
             self.clear_faults()
+
+    def tick(self) -> None:
+        self.pub_static.put(tf.static_transforms(self.clock.now(), self.profile.lidar.mount, self.params.frame_id))
 
     def raise_fault(self, code: str, message: str) -> None:
         self.log("fault", level="error", code=code, message=message)

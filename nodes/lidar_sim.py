@@ -2,7 +2,8 @@
 
 Scans are taken at exact plant-step instants (every `scan_period_steps` steps of ground truth), with
 the core's noise model (`lidar.cast_ranges`); the profile's lidar settings can be overridden here.
-Each scan carries its publish time as the pipeline-latency origin.
+Each scan carries its publish time as the pipeline-latency origin. The node owns the lidar's mount:
+it re-publishes `tf_static` (base_footprint → base_link → `frame_id`) every second (locus_runtime/tf.py).
 """
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from locus_runtime import messages as m
+from locus_runtime import tf
 from locus_runtime.config import ConfigError
 from locus_runtime.lidar import cast_ranges
 from locus_runtime.node import Node
@@ -32,6 +34,7 @@ class Params:
 
 class LidarSim(Node):
     Params = Params
+    rate_hz = 1.0 / tf.STATIC_PERIOD_S  # tick: tf_static
 
     def setup(self) -> None:
         if not self.graph.scenario:
@@ -44,6 +47,7 @@ class LidarSim(Node):
         self.rng = np.random.default_rng(self.params.seed)
         self.noisy = self.lidar.noise_std > 0 or self.lidar.spurious_rate > 0 or self.lidar.dropout_rate > 0
         self.pub = self.publisher("scan")
+        self.pub_static = self.publisher("tf_static")
         self.last_step = -1
         self.subscribe("ground_truth", self.on_truth)
 
@@ -59,6 +63,10 @@ class LidarSim(Node):
         ranges = cast_ranges(self.world, pose[None], self.lidar, self.rng if self.noisy else None)[0]
         self.pub.put(m.laser_scan(t, ranges, self.lidar, self.params.frame_id, 1.0 / self.lidar.scan_hz),
                      origin_ns=time.monotonic_ns())
+
+
+    def tick(self) -> None:
+        self.pub_static.put(tf.static_transforms(self.clock.now(), self.lidar.mount, self.params.frame_id))
 
 
 NODE = LidarSim

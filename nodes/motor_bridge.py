@@ -1,8 +1,11 @@
 """Motor bridge: cmd_vel → the robot profile's limits → wheel speeds → a backend, with safety overrides.
 
 It holds the latest command and re-sends it at `rate_hz`; it sends zero instead when the command is
-older than `cmd_timeout_s` (watchdog), when the fault monitor's e-stop is engaged, or when the e-stop
-heartbeat is missing/stale (`require_estop`).
+older than `cmd_timeout_s` (watchdog), when the fault monitor's e-stop is engaged, when the e-stop
+heartbeat is missing/stale (`require_estop`), the moment the e-stop's source (`estop_source`) or the
+command's (`cmd_source`) loses its liveliness (a killed node's session ends at once), and — under sim
+time — when neither the clock nor a command has moved for `clock_timeout_s` of wall time (a dead
+router freezes the sim clock this node ticks on, which would otherwise freeze its watchdog too).
 
 Command guard (when the graph has the `cmd_source` node, normally the supervisor): a cmd_vel is
 taken only if (1) its Zenoh source info names the session that declared itself as that node
@@ -19,31 +22,38 @@ Every command it holds is published on `wheel_cmd` with the stamp of the scan it
 that scan's age — the end of the latency pipeline.
 
 Backends:
-- `sim`: wheel_cmd is what sim_world integrates.
+- `sim`: each command goes to sim_world over the simulated motor cable (`locus_runtime.wheel_link`), a
+  local socket off the bus, as the OpenCR hears the bridge over USB and not over the network.
 - `opencr`: the TurtleBot 3's OpenCR board (DYNAMIXEL Protocol 2.0 through the official dynamixel-sdk),
   driven by `locus_runtime.opencr_link.OpenCRBackend`, a worker thread that owns the port (heartbeat,
   cmd_velocity, state reads, reconnects), so serial I/O never holds up the cmd_vel handler. This node
   publishes its readings as `wheel_state`, `imu` and `battery` and its link losses as Faults.
   Every (re)connect starts from zero: a command held from before it never reaches the wheels, only
   a fresh cmd_vel does. On exit it writes zero, then turns torque off.
+
+A SIGKILLed bridge has no last words: the launcher that started it then calls `failsafe`, which
+writes zero on the bridge's cable or serial port itself (the OpenCR's own 500 ms heartbeat stop is
+the last resort, when the launcher died too).
 """
 from __future__ import annotations
 
 import math
+import threading
 import time
 from collections import Counter, OrderedDict
 from dataclasses import dataclass
-from typing import Literal, Protocol
+from typing import Callable, Literal, Protocol
 
 import numpy as np
 
 from locus_runtime import messages as m
 from locus_runtime import opencr as oc
+from locus_runtime import wheel_link
 from locus_runtime.command_filter import Certificate, check_command
 from locus_runtime.config import ConfigError
 from locus_runtime.dynamics import wheel_speeds
-from locus_runtime.node import Node
-from locus_runtime.opencr_link import OpenCRBackend
+from locus_runtime.node import GraphConfig, Node, node_params
+from locus_runtime.opencr_link import OpenCRBackend, write_stop
 
 SERIAL_FAULT = "motor/serial_error"
 REJECT_FAULT = "motor/command_rejected"  # ERROR: a sender that is not cmd_source, or a CBF-violating command
@@ -59,6 +69,8 @@ class Params:
     cmd_timeout_s: float = 0.25
     require_estop: bool = True
     estop_timeout_s: float = 1.0
+    estop_source: str = "fault_monitor"  # the graph node publishing the e-stop: its lost liveliness zeroes at once
+    clock_timeout_s: float = 0.25  # sim time only: wall seconds with neither a clock tick nor a command → zero
     cmd_source: str = "supervisor"  # the graph node whose commands are taken; absent from the graph: no guard
     cbf_filter: bool = True  # also check each command against its scan's certificate
     certificate_history: int = 16  # certificates kept (by scan stamp) for commands still in flight
@@ -85,6 +97,8 @@ class Params:
             raise ConfigError(f"baud: must be positive, got {self.baud}")
         if not 0 <= self.device_id <= 252:
             raise ConfigError(f"device_id: must be a DYNAMIXEL ID in 0..252, got {self.device_id}")
+        if self.clock_timeout_s <= 0:
+            raise ConfigError(f"clock_timeout_s: must be positive, got {self.clock_timeout_s}")
         if self.certificate_history < 1:
             raise ConfigError("certificate_history: must be >= 1")
         if self.retries < 0:
@@ -104,15 +118,21 @@ class Backend(Protocol):
 
 
 class SimBackend:
-    """The simulator reads the bridge's own wheel_cmd topic: nothing else to drive."""
+    """Wheel speeds to sim_world over the simulated motor cable, with the scan stamp lockstep waits for."""
 
     epoch = 0
 
+    def __init__(self, cable: str, profile, source_stamp: Callable[[], float]):
+        self.sender = wheel_link.CableSender(cable)
+        self.profile = profile
+        self.source_stamp = source_stamp
+
     def send(self, v: float, omega: float, epoch: int) -> None:
-        pass
+        left, right = wheel_speeds(np.array([v, omega]), self.profile.wheel_radius, self.profile.wheel_separation)
+        self.sender.send(float(left), float(right), self.source_stamp())
 
     def close(self) -> None:
-        pass
+        self.sender.close()
 
 
 class MotorBridge(Node):
@@ -135,10 +155,15 @@ class MotorBridge(Node):
         self.epoch = 0  # the backend connection the held command belongs to
         self.pub = self.publisher("wheel_cmd", block=True)
         self.pub_fault = self.publisher("faults", block=True)
-        self.backend: Backend = SimBackend()
+        self.backend: Backend = SimBackend(wheel_link.cable_path(self.graph.robot, self.bus.endpoint), self.profile,
+                                           lambda: self.source_stamp)
+        self.cmd_mono = -math.inf  # wall (monotonic) time of the last command taken or refused
+        self.watch_estop_source()
         self.setup_guard()
         self.subscribe("cmd_vel", self.on_cmd)
         self.subscribe("estop", self.on_estop)
+        if self.graph.use_sim_time:
+            threading.Thread(target=self.watch_wall_clock, name="wall-watchdog", daemon=True).start()
         if self.params.backend == "opencr":
             self.ticks = (oc.TickUnwrapper(), oc.TickUnwrapper())
             self.pub_state = {k: self.publisher(k) for k in ("wheel_state", "imu", "battery")}
@@ -166,6 +191,42 @@ class MotorBridge(Node):
             (self.source_zids.add if alive else self.source_zids.discard)(zid)
             self.log("cmd_source", level="info" if len(self.source_zids) == 1 else "warn",
                      source=self.params.cmd_source, sessions=sorted(self.source_zids))
+            if not alive:
+                self.apply()
+
+    def watch_estop_source(self) -> None:
+        """Track the e-stop publisher's sessions: its lost liveliness zeroes now, not after estop_timeout_s."""
+        self.estop_zids: set[str] | None = None  # None: no e-stop source in the graph (or not required)
+        if not (self.params.require_estop and self.params.estop_source in self.graph.nodes):
+            return
+        self.estop_zids = set()
+        self.estop_seen = False
+
+        def on_estop_identity(zid: str, alive: bool) -> None:
+            with self.lock:
+                (self.estop_zids.add if alive else self.estop_zids.discard)(zid)
+                self.estop_seen = self.estop_seen or alive
+                if not alive:
+                    self.log("estop_source_lost", level="warn", source=self.params.estop_source)
+                    self.apply()
+
+        self.bus.watch_identity(self.params.estop_source, on_estop_identity)
+
+    def watch_wall_clock(self) -> None:
+        """Under sim time the ticks follow the clock: this thread re-applies on wall time when it stalls."""
+        while not self.stop_event.wait(0.02):
+            with self.lock:
+                if self.clock_stalled():
+                    self.apply()
+
+    def clock_stalled(self) -> bool:
+        """Neither the sim clock nor a command moved for clock_timeout_s of wall time (router or sim gone).
+        Under lockstep the clock also waits for a slow command; zero then is harmless: the plant is frozen
+        until the command comes, and the command, fresh, is applied."""
+        if not self.graph.use_sim_time or not self.clock.started:
+            return False
+        now, limit = time.monotonic(), self.params.clock_timeout_s
+        return now - self.clock.updated_mono > limit and now - self.cmd_mono > limit
 
     def on_certificate(self, msg, raw) -> None:
         stamp = m.stamp_seconds(msg.header.stamp)
@@ -209,6 +270,7 @@ class MotorBridge(Node):
         supervisor's own command, whose zero then stands for its scan (sim_world's lockstep waits for it)."""
         self.rejected[kind] += 1
         self.cmd, self.cmd_t, self.limited = np.zeros(2), self.clock.now(), False
+        self.cmd_mono = time.monotonic()
         if msg is not None:
             self.source_stamp = m.stamp_seconds(msg.header.stamp)
         code, severity = (MISSING_FAULT, FAULT_WARN) if kind == "no_certificate" else (REJECT_FAULT, FAULT_ERROR)
@@ -275,6 +337,7 @@ class MotorBridge(Node):
         u = self.profile.clip(np.array(m.twist_command(msg)))
         self.limited = not np.allclose(u, m.twist_command(msg))
         self.cmd, self.cmd_t = u, self.clock.now()
+        self.cmd_mono = time.monotonic()
         self.source_stamp = m.stamp_seconds(msg.header.stamp)
         self.source_age_ms = (time.monotonic_ns() - raw.origin_ns) / 1e6 if raw.origin_ns is not None else math.nan
         self.apply()
@@ -289,12 +352,20 @@ class MotorBridge(Node):
     def override(self) -> str:
         """Why the held command must not reach the wheels ('' if it may)."""
         now = self.clock.now()
+        if self.stop_event.is_set():
+            return "shutting down"
         if self.estop_engaged:
             return f"estop: {self.estop_reason}"
         if self.params.require_estop and (self.estop_t is None or now - self.estop_t > self.params.estop_timeout_s):
             return "no e-stop heartbeat"
+        if self.estop_zids is not None and self.estop_seen and not self.estop_zids:
+            return f"estop: {self.params.estop_source} lost"
+        if self.guard and not self.source_zids:
+            return f"watchdog: {self.params.cmd_source} offline"
         if self.cmd_t is None or now - self.cmd_t > self.params.cmd_timeout_s:
             return "watchdog: cmd_vel stale"
+        if self.clock_stalled():
+            return "watchdog: clock stalled"
         return ""
 
     def apply(self) -> None:
@@ -345,6 +416,21 @@ class MotorBridge(Node):
             self.backend.close()
             if isinstance(self.backend, OpenCRBackend):
                 self.log("opencr_stats", **self.backend.stats)
+
+
+def failsafe(graph: GraphConfig, name: str, endpoint: str) -> str:
+    """Zero the wheels this bridge drove, after its process died without last words (run by the launcher,
+    which saw it exit). Returns what was done, for the launcher's log."""
+    params = node_params(graph, name, MotorBridge)
+    if params.backend == "opencr":
+        write_stop(params.port, params.baud, params.device_id)
+        return f"zero velocity and torque off written to {params.port}"
+    sender = wheel_link.CableSender(wheel_link.cable_path(graph.robot, endpoint))
+    try:
+        sent = sender.send(0.0, 0.0, 0.0)
+    finally:
+        sender.close()
+    return "zero written on the sim cable" if sent else "sim cable unreachable (sim_world gone)"
 
 
 NODE = MotorBridge

@@ -2,6 +2,9 @@
 
 The odom frame starts at `initial_pose` (in simulation the scenario's start, so odom = world); goals
 arrive on `goal` (PoseStamped in the odom frame) or come from the graph's scenario / `goal` param.
+With `publish_tf`, every pose is also the tf odom → base_footprint (REP-105, locus_runtime/tf.py).
+Absurd wheel readings (a tick jump beyond the profile's wheels, a repeated, backwards or far-ahead
+stamp) are refused by `WheelOdometry` and counted under their reason on `wheel_state`.
 """
 from __future__ import annotations
 
@@ -11,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from locus_runtime import messages as m
+from locus_runtime import tf
 from locus_runtime.dynamics import goal_in_body
 from locus_runtime.node import Node
 from locus_runtime.odometry import WheelOdometry
@@ -23,6 +27,7 @@ class Params:
     ticks_per_rev: int = 4096
     initial_pose: tuple[float, float, float] | None = None  # default: the scenario's start, else 0
     goal: tuple[float, float] | None = None  # default: the scenario's goal, else none until `goal`
+    publish_tf: bool = True  # odom → base_footprint on `tf`, stamped like the odometry
 
 
 class Odometry(Node):
@@ -33,11 +38,11 @@ class Odometry(Node):
         pose = self.params.initial_pose or (scenario.start if scenario else (0.0, 0.0, 0.0))
         goal = self.params.goal or (scenario.goal if scenario else None)
         self.goal = None if goal is None else np.asarray(goal, dtype=np.float64)
-        self.odom = WheelOdometry(self.profile.wheel_radius, self.profile.wheel_separation,
-                                  self.params.ticks_per_rev, tuple(pose))
+        self.odom = WheelOdometry.for_profile(self.profile, self.params.ticks_per_rev, tuple(pose))
         self.imu_yaw: float | None = None
         self.pub_odom = self.publisher("odom")
         self.pub_goal = self.publisher("goal_relative")
+        self.pub_tf = self.publisher("tf") if self.params.publish_tf else None
         self.subscribe("wheel_state", self.on_wheels)
         self.subscribe("goal", self.on_goal)
         if self.params.use_imu:
@@ -53,10 +58,16 @@ class Odometry(Node):
 
     def on_wheels(self, msg, raw) -> None:
         t = m.stamp_seconds(msg.header.stamp)
-        pose = self.odom.update(t, int(msg.left_ticks), int(msg.right_ticks),
+        resyncs = self.odom.resyncs
+        pose = self.odom.update(t, int(msg.left_ticks), int(msg.right_ticks),  # absurd: raises, counted, dropped
                                 self.imu_yaw if self.params.use_imu else None)
+        if self.odom.resyncs != resyncs:
+            self.log("odometry_resync", level="warn", t=t, reason="a consistent run of refused wheel readings "
+                     "(a stall, a restarted board or clock) is the new reference")
         v, w = self.odom.twist
         self.pub_odom.put(m.odometry(t, *pose, v, w), origin_ns=raw.origin_ns)
+        if self.pub_tf is not None:
+            self.pub_tf.put(tf.tf_message([tf.transform(t, tf.ODOM, tf.FOOTPRINT, pose)]))
         if self.goal is not None:
             g = goal_in_body(pose[None], self.goal[None])[0]
             self.pub_goal.put(m.make("locus_msgs/msg/GoalRelative", t, "base_link", x=float(g[0]), y=float(g[1]),

@@ -1,5 +1,8 @@
 """Simulated plant and world: integrates the unicycle at 1/sim_dt from the motor bridge's wheel command.
 
+The command comes over the simulated motor cable (`locus_runtime.wheel_link`), a local socket off the
+bus, as the OpenCR hears the bridge over USB: a dead router does not cut the bridge from the wheels.
+
 It is the graph's clock source: it publishes `clock` (sim time) every step, paced at `speed` × real
 time, plus ground truth, simulated wheel ticks and IMU yaw, and a `sim_status` with clearance,
 collision and goal arrival (latched). With `lockstep`, at every scan instant it waits (bounded) for
@@ -7,12 +10,13 @@ the wheel command derived from that scan, so the distributed loop applies each c
 moment of its observation — as the in-process benchmark does — at any speed.
 
 Firmware heartbeat: like the OpenCR, which zeroes the wheels when its heartbeat stops changing for
-500 ms, the plant applies zero once no (decodable, finite) wheel_cmd has arrived for
-`heartbeat_timeout_s` of sim time: every wheel_cmd sample is a heartbeat (the bridge sends them at
-its rate_hz). The first step that starts more than the timeout after the last one applies zero, so a
+500 ms, the plant applies zero once no (decodable, finite) cable frame has arrived for
+`heartbeat_timeout_s` of sim time: every frame is a heartbeat (the bridge sends them at its rate_hz). The first step that starts more than the timeout after the last one applies zero, so a
 dead bridge stops the simulated robot within 0.5 s + one step. Sim time, not wall time: it is the time
 the plant moves in (under lockstep a dead bridge also slows the clock, which must not stretch the
-distance driven blind).
+distance driven blind). Each change between still and moving wheels is logged (`wheels_stopped` /
+`wheels_moving`, with the wall-clock `mono` time) for `locus bench faults`, which reads it from the log
+(not the bus, which it may have just killed).
 """
 from __future__ import annotations
 
@@ -25,6 +29,8 @@ import numpy as np
 
 from locus_runtime import messages as m
 from locus_runtime import opencr as oc
+from locus_runtime import tf
+from locus_runtime import wheel_link
 from locus_runtime.config import ConfigError
 from locus_runtime.node import Node
 from locus_runtime.plant import Plant
@@ -69,18 +75,30 @@ class SimWorld(Node):
         # ground truth is the simulated lidar's input: with lockstep a lost scan-instant sample stalls the
         # plant for lockstep_timeout_s, so it is never dropped (a slow subscriber slows the simulation)
         self.pub = {k: self.publisher(k, block=k == "ground_truth")
-                    for k in ("clock", "ground_truth", "wheel_state", "imu", "sim_status")}
-        self.subscribe("wheel_cmd", self.on_wheel_cmd)
+                    for k in ("clock", "ground_truth", "wheel_state", "imu", "sim_status", "tf")}
+        self.world_odom = tf.world_to_odom(self.scenario.start, tf.odom_initial_pose(self.graph, self.scenario.start))
+        self.moving = False  # the applied wheels, for the wheels_stopped / wheels_moving log
+        self.cable = wheel_link.CableReceiver(wheel_link.cable_path(self.graph.robot, self.bus.endpoint))
+        self.cable_thread = threading.Thread(target=self.read_cable, name="cable", daemon=True)
+        self.cable_thread.start()
 
-    def on_wheel_cmd(self, msg, raw) -> None:
-        wheels = np.array([msg.left_velocity, msg.right_velocity], dtype=np.float64)
-        if not np.isfinite(wheels).all():
-            raise ValueError("non-finite wheel velocity")
-        with self.cmd_cond:
-            self.wheels = wheels
-            self.heartbeat_t = self.sim_t
-            self.cmd_source_t = max(self.cmd_source_t, m.stamp_seconds(msg.source_stamp))
-            self.cmd_cond.notify_all()
+    def read_cable(self) -> None:
+        """Frames from the bridge; a malformed one is dropped and counted like a bad bus sample."""
+        while not self.stop_event.is_set():
+            try:
+                frame = self.cable.receive(0.1)
+            except ValueError as exc:
+                self.counters.add("cable", "received")
+                self.malformed("cable", str(exc).split(":")[0], exc)
+                continue
+            if frame is None:
+                continue
+            self.counters.add("cable", "received")
+            with self.cmd_cond:
+                self.wheels = np.array([frame.left, frame.right])
+                self.heartbeat_t = self.sim_t
+                self.cmd_source_t = max(self.cmd_source_t, frame.source_stamp)
+                self.cmd_cond.notify_all()
 
     def publish_state(self, t: float, k: int) -> None:
         plant = self.plant
@@ -99,6 +117,9 @@ class SimWorld(Node):
         status_every = max(1, int(round(1.0 / (self.params.status_hz * self.profile.sim_dt))))
         if k % status_every == 0 or plant.done:
             self.pub["sim_status"].put(m.make("locus_msgs/msg/SimStatus", t, "world", **plant.status_fields(t)))
+            # tf at the status rate: world → odom (fixed, locus_runtime/tf.py) and the true pose beside the estimate
+            self.pub["tf"].put(tf.tf_message([tf.transform(t, tf.WORLD, tf.ODOM, self.world_odom),
+                                              tf.transform(t, tf.WORLD, tf.TRUTH, (x, y, th))]))
 
     def wait_for_command(self, t: float) -> None:
         deadline = time.monotonic() + self.params.lockstep_timeout_s
@@ -146,9 +167,15 @@ class SimWorld(Node):
             self.log("heartbeat_lost" if lost else "heartbeat_restored", level="warn" if lost else "info",
                      sim_time=round(t, 4), silent_s=round(silent_s, 4))
         self.heartbeat_lost = lost
+        moving = bool(np.any(wheels != 0.0))
+        if moving != self.moving:
+            self.moving = moving
+            self.log("wheels_moving" if moving else "wheels_stopped", sim_time=round(t, 4), mono=time.monotonic())
         return wheels
 
     def teardown(self) -> None:
+        if hasattr(self, "cable"):
+            self.cable.close()
         plant = getattr(self, "plant", None)
         self.log("sim_end", lockstep_misses=getattr(self, "lockstep_misses", 0),
                  collided=plant is not None and plant.collided, reached=plant is not None and plant.reached)

@@ -20,6 +20,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from locus_runtime import messages as m
+from locus_runtime import wheel_link
 from locus_runtime.bus import TOPICS, Bus, RawSample
 from locus_runtime.node import load_graph, node_class
 
@@ -32,8 +33,7 @@ NODE_TOPICS = {  # every input of the sim graph's Node.subscribe-based nodes
     "odometry": ("wheel_state", "goal", "imu"),
     "lidar_sim": ("ground_truth",),
     "motor_bridge": ("cmd_vel", "estop", "certificates"),
-    "sim_world": ("wheel_cmd",),
-}
+}  # sim_world hears the bridge over the motor cable, off the bus: test_cable_frames_are_decoded_or_refused
 FUZZ = settings(max_examples=EXAMPLES, derandomize=True, database=None, deadline=None, print_blob=True,
                 suppress_health_check=list(HealthCheck))
 MAX_CALL_S = 10.0  # a "hang": one sample held a node this long (generous on a loaded machine)
@@ -214,6 +214,17 @@ def bases(paper):
     return base_messages(paper)
 
 
+def next_valid(node, topic: str, bases):
+    """A valid sample of `topic` for the node now: the base message, but for the odometry's wheel ticks one
+    that continues the estimator's last good reading (a repeated or older stamp is refused, odometry.py)."""
+    last = getattr(getattr(node, "odom", None), "last", None)
+    if topic != "wheel_state" or last is None:
+        return bases[topic]
+    return m.make("locus_msgs/msg/WheelState", last.t + 0.01, "base_link", left_ticks=last.left,
+                  right_ticks=last.right, left_position=0.15, right_position=0.18, left_velocity=0.0,
+                  right_velocity=0.0)
+
+
 def feed(node, topic: str, batch) -> None:
     """Feed a batch into the node's input path; every sample is counted and none takes MAX_CALL_S."""
     before = node.counters.snapshot().get(topic, {"received": 0, "dropped": 0})
@@ -244,7 +255,7 @@ def test_every_input_survives_generated_and_mutated_payloads(nodes, bases, name,
     assert reasons.get("bad_stamp", 0) + reasons.get("non_finite", 0) + reasons.get("out_of_range", 0) > 0, reasons
     # the node still works: a valid sample is accepted
     valid = node.counters.snapshot()[topic]["malformed"]
-    node.inputs[topic](sample(topic, TOPICS[topic], m.encode(bases[topic])))
+    node.inputs[topic](sample(topic, TOPICS[topic], m.encode(next_valid(node, topic, bases))))
     assert node.counters.snapshot()[topic]["malformed"] == valid
     print(f"{name}/{topic}: {counts} reasons={reasons}")
 
@@ -297,3 +308,19 @@ def test_garbage_commands_never_reach_the_wheels(graph, router, bases):
             assert any(v != 0 for cmd in wait_for(len(published) + 1)[len(published):] for v in cmd)
         finally:
             close(bridge)
+
+
+@FUZZ
+@given(data=st.one_of(st.binary(max_size=64),
+                      st.tuples(st.sampled_from(FLOATS + [0.5, -3.0]), st.sampled_from(FLOATS + [0.5]),
+                                st.sampled_from(FLOATS + [12.5])).map(
+                          lambda x: wheel_link.FRAME.pack(wheel_link.MAGIC, 7, *x))))
+def test_cable_frames_are_decoded_or_refused(data):
+    """The sim's motor cable: a frame decodes to finite, bounded wheel speeds, or raises ValueError."""
+    try:
+        frame = wheel_link.decode(data)
+    except ValueError as exc:
+        assert str(exc).split(":")[0] in {"wrong_size", "bad_magic", "non_finite", "absurd"}
+        return
+    assert all(np.isfinite([frame.left, frame.right, frame.source_stamp]))
+    assert max(abs(frame.left), abs(frame.right)) <= wheel_link.MAX_WHEEL_RAD_S

@@ -4,7 +4,9 @@ import math
 import numpy as np
 import pytest
 
+from locus_runtime import diagnostics
 from locus_runtime import messages as m
+from locus_runtime import tf
 from locus_runtime.bus import TOPICS
 
 
@@ -22,6 +24,11 @@ def sample(typename: str, paper):
         return m.imu(t, -2.0, 0.25)
     if typename == "rosgraph_msgs/msg/Clock":
         return m.clock(t)
+    if typename == "tf2_msgs/msg/TFMessage":
+        return tf.static_transforms(t, (-0.032, 0.0, 0.0), "base_scan")
+    if typename == "diagnostic_msgs/msg/DiagnosticArray":
+        counters = {"received": 3, "malformed": 1, "malformed.non_finite": 1, "dropped": 0}
+        return diagnostics.Report("odometry", "sim").message(t, {"wheel_state": counters})
     if typename == "sensor_msgs/msg/BatteryState":
         cls = m.msg_class(typename)
         f = np.zeros(0, dtype=np.float32)
@@ -52,7 +59,8 @@ def test_every_topic_type_round_trips(topic, paper):
     assert m.encode(back) == data  # float32 fields were rounded once, then are stable
     plain, again = m.to_plain(back), m.to_plain(m.decode(m.encode(back), typename))
     assert plain == again
-    stamp = plain["clock"] if typename == "rosgraph_msgs/msg/Clock" else plain["header"]["stamp"]
+    stamp = (plain["clock"] if typename == "rosgraph_msgs/msg/Clock" else plain["transforms"][0]["header"]["stamp"]
+             if typename == "tf2_msgs/msg/TFMessage" else plain["header"]["stamp"])
     assert stamp == {"sec": 12, "nanosec": 345000000}
     assert m.typename_from_encoding(m.encoding_for(typename)) == typename
     assert m.msgdef(typename).strip()

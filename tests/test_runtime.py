@@ -8,6 +8,7 @@ import pytest
 
 from conftest import wait_until_alive
 from locus_runtime import messages as m
+from locus_runtime import wheel_link
 from locus_runtime.bus import Bus
 from locus_runtime.config import ConfigError
 from locus_runtime.launcher import Launcher
@@ -59,7 +60,7 @@ def alive(pid: int) -> bool:
 # every topic a node decodes, and who must count it
 INPUTS = {"scan": "certificate_evaluator", "goal_relative": "certificate_evaluator", "certificates": "supervisor",
           "cmd_vel": "motor_bridge", "estop": "motor_bridge", "wheel_state": "odometry", "imu": "odometry",
-          "goal": "odometry", "ground_truth": "lidar_sim", "wheel_cmd": "sim_world"}
+          "goal": "odometry", "ground_truth": "lidar_sim"}
 
 
 @pytest.mark.timeout(120)
@@ -77,6 +78,11 @@ def test_malformed_input_is_counted_and_ignored_and_sigterm_closes_sessions(prio
                 pub.put_bytes(b"\x00\x01\x00\x00not-cdr")  # undecodable
             # decodes fine but is invalid: NaN command / NaN ranges
             pubs["cmd_vel"].put(m.twist_stamped(0.0, float("nan"), 0.0))
+            # the motor cable (off the bus): a short frame and a NaN frame
+            cable = wheel_link.CableSender(wheel_link.cable_path(graph.robot, launcher.endpoint))
+            cable.sock.sendto(b"garbage", cable.path)
+            cable.sock.sendto(wheel_link.FRAME.pack(wheel_link.MAGIC, 1, float("nan"), 0.0, 0.0), cable.path)
+            cable.close()
             time.sleep(1.0)
             assert not launcher.dead(), "a node died on malformed input:\n" + "\n".join(launcher.lines)
         pids = launcher.pids()
@@ -91,6 +97,7 @@ def test_malformed_input_is_counted_and_ignored_and_sigterm_closes_sessions(prio
         counts = records[node]["counters"][topic]
         assert counts["malformed"] >= 1, (topic, node, counts)
     assert records["motor_bridge"]["counters"]["cmd_vel"]["malformed"] >= 2  # the NaN command too
+    assert records["sim_world"]["counters"]["cable"]["malformed"] >= 2, records["sim_world"]["counters"]
     for name in graph.nodes:
         assert records[name]["session_closed"] is True, name
     assert records["router"]["session_closed"] is True

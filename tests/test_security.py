@@ -119,7 +119,8 @@ def test_access_rules_follow_who_publishes_what(graph):
 def test_every_topic_has_its_publishers_rights_and_the_table_matches_the_nodes():
     """PUBLISHES is the ACL's source: a node that starts publishing a topic must appear there, or the
     router would silently drop its samples under --secure."""
-    put_by = {t for topics in [*security.PUBLISHES.values(), security.OPERATOR_TOPICS] for t in topics}
+    put_by = {t for topics in [*security.PUBLISHES.values(), security.OPERATOR_TOPICS, security.EVERY_NODE_PUBLISHES]
+              for t in topics}
     assert put_by == set(TOPICS)
     for module, topics in security.PUBLISHES.items():
         source = Path(module.replace(".", "/") + ".py").read_text()

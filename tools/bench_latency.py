@@ -7,7 +7,9 @@ carried through every hop as the sample attachment). Stages seen by the benchmar
 subscriber (which adds its own wake-up): scan → certificates, scan → cmd_vel; plus the evaluator's
 compute time and how many certificates it sent per scan (1 = no stale re-evaluations). The load
 average is part of the result: on a shared machine the numbers mean little without it. With
-`record`, the graph runs with its recorder (`locus launch --record`) attached. Run:
+`record`, the graph runs with its recorder (`locus launch --record`) attached; with `view`, with
+`locus view` bridging it (its own process, as `locus launch --view` starts it) and a Foxglove
+WebSocket client subscribed to every channel (`viewer_client`), so the viewer does all its work. Run:
 `locus bench latency --json PATH` or `python -m tools.bench_latency`.
 """
 from __future__ import annotations
@@ -39,7 +41,7 @@ def _checkpoint(profile, checkpoint, tmp: Path) -> tuple[Path, str]:
 
 
 def run(samples: int = 300, rate_hz: float = 10.0, checkpoint=None, warmup: int = 10, profile_name: str = "paper",
-        sink=None, record: str | Path | None = None) -> dict:
+        sink=None, record: str | Path | None = None, view: bool = False) -> dict:
     from locus_runtime import messages as m  # noqa: PLC0415
     from locus_runtime.bus import Bus  # noqa: PLC0415
     from locus_runtime.launcher import Launcher  # noqa: PLC0415
@@ -100,7 +102,10 @@ def run(samples: int = 300, rate_hz: float = 10.0, checkpoint=None, warmup: int 
 
     launcher = Launcher(graph, sink=sink or (lambda line: None), run_dir=tmp, record=record)
     launcher.start()
+    viewer = client = None
     try:
+        if view:
+            viewer, client = _start_view(graph, launcher)
         with Bus(graph.robot, launcher.endpoint) as bus:
             bus.subscribe("wheel_cmd", on_wheel)
             bus.subscribe("certificates", on_cert)
@@ -145,6 +150,12 @@ def run(samples: int = 300, rate_hz: float = 10.0, checkpoint=None, warmup: int 
                 time.sleep(max(0.0, next_t - time.monotonic()))
             time.sleep(0.5)
     finally:
+        if client is not None:
+            client.stop()
+        if viewer is not None:
+            from locus_runtime.commands.view import stop_viewer  # noqa: PLC0415
+
+            stop_viewer(viewer)
         launcher.stop()
     load = [round(x, 2) for x in os.getloadavg()]
     with lock:
@@ -166,11 +177,35 @@ def run(samples: int = 300, rate_hz: float = 10.0, checkpoint=None, warmup: int 
         "certificates_per_scan": round(n_certs[0] / max(1, n_scans[0]), 3),
         "loadavg": load,
         "recorder": record is not None,
+        "viewer": view,
+        "viewer_client_messages": sum(client.counts.values()) if client is not None else None,
         "checkpoint": ckpt_kind,
         "what": "scan publish → motor_bridge holding the command (evaluator, supervisor, bridge: 3 hops via router)",
         "all_ms": lat.round(4).tolist(),
     }
     return result
+
+
+def _start_view(graph, launcher):
+    """`locus view` on the bench graph and a Foxglove client subscribed to everything it advertises."""
+    import socket  # noqa: PLC0415
+
+    from locus_runtime.commands.view import start_viewer  # noqa: PLC0415
+    from locus_runtime.viewer_client import FoxgloveClient  # noqa: PLC0415
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    viewer = start_viewer(graph.robot, launcher.endpoint, launcher.graph_path, port=port)
+    deadline = time.monotonic() + 30
+    while True:
+        try:
+            return viewer, FoxgloveClient(f"ws://127.0.0.1:{port}").start(timeout=2.0)
+        except ConnectionError:
+            if time.monotonic() > deadline or viewer.poll() is not None:
+                viewer.kill()
+                raise RuntimeError("locus view did not come up for the latency bench") from None
+            time.sleep(0.2)
 
 
 def _median(xs: list[float]) -> float | None:

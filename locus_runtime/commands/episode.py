@@ -23,8 +23,9 @@ def resolve_checkpoint(graph, profile) -> Path:
 
 def run_episode(graph, profile, scenario, limit_s: float, run_dir: Path, *, checkpoint: Path, headless: bool,
                 verbose: bool, record: Path | None, json_path: Path | None, png: Path | None,
-                command: str = "locus sim", secure: Path | None = None) -> None:
-    """Launch `graph`, show a live status line (plain lines when headless), write outcome JSON + PNG, exit."""
+                command: str = "locus sim", secure: Path | None = None, view_port: int | None = None) -> None:
+    """Launch `graph`, show a live status line (plain lines when headless), write outcome JSON + PNG and the
+    time plot (`timeline.png` beside the trajectory), exit. `view_port`: serve it to Foxglove meanwhile."""
     from rich.console import Console  # noqa: PLC0415
 
     from locus_runtime.sim_session import run_sim, save_outcome  # noqa: PLC0415
@@ -39,6 +40,17 @@ def run_episode(graph, profile, scenario, limit_s: float, run_dir: Path, *, chec
         if verbose or (not ended.is_set() and (" ERROR " in line or "[launcher]" in line)):
             console.print(line, markup=False, highlight=False)
 
+    viewers = []
+
+    def start_view(launcher) -> None:
+        from locus_runtime.commands.view import start_viewer  # noqa: PLC0415
+
+        viewers.append(start_viewer(graph.robot, launcher.endpoint, launcher.graph_path, port=view_port, secure=secure,
+                                    log=log_file))  # its lines go to nodes.log, not through the live status
+        console.print(f"view: Foxglove → Open connection → ws://127.0.0.1:{view_port} "
+                      "(layout configs/foxglove/locus.json)", highlight=False)
+
+    on_start = start_view if view_port is not None else None
     console.print(f"{command}: profile {profile.name}, scenario {scenario.name}, checkpoint {checkpoint}, "
                   f"speed {graph.speed}×, limit {limit_s} s; logs in {run_dir / 'nodes.log'}", highlight=False)
     if headless or not console.is_terminal:
@@ -49,23 +61,32 @@ def run_episode(graph, profile, scenario, limit_s: float, run_dir: Path, *, chec
                 last[0] = time.monotonic()
                 console.print(line, highlight=False, soft_wrap=True)
         outcome = run_sim(graph, limit_s, run_dir, sink=sink, on_status=show, record=record,
-                          on_end=lambda _: ended.set(), secure=secure)
+                          on_end=lambda _: ended.set(), secure=secure, on_start=on_start)
     else:
         from rich.live import Live  # noqa: PLC0415
 
         with Live(console=console, refresh_per_second=8, transient=False) as live:
             outcome = run_sim(graph, limit_s, run_dir, sink=sink, on_status=lambda s: live.update(s), record=record,
-                              on_end=lambda _: ended.set(), secure=secure)
+                              on_end=lambda _: ended.set(), secure=secure, on_start=on_start)
+    for proc in viewers:
+        from locus_runtime.commands.view import stop_viewer  # noqa: PLC0415
+
+        stop_viewer(proc)
     log_file.close()
     json_out = json_path or run_dir / "outcome.json"
     png_out = png or run_dir / "trajectory.png"
     save_outcome(outcome, json_out, png_out, scenario, profile.goal_tolerance)
+    from locus_runtime.plots import time_plot  # noqa: PLC0415
+
+    time_out = png_out.with_name(png_out.stem + "_timeline.png") if png else run_dir / "timeline.png"
+    time_plot(time_out, outcome.timeline, f"{outcome.scenario}: h, V, mode, command, clearance",
+              clearance_floor=profile.robot_radius)
     verdict = ("[red]COLLIDED[/red]" if outcome.collided else "[green]REACHED[/green]" if outcome.reached
                else f"[yellow]NOT REACHED ({outcome.end_reason})[/yellow]")
     when = f" in {outcome.time_s:.2f} s" if outcome.reached else ""
     console.print(f"{verdict}{when} — min clearance {outcome.min_clearance_m:.3f} m, "
                   f"{outcome.mode_switches} mode switches, {outcome.wall_s:.1f} s wall")
-    console.print(f"outcome {json_out}\ntrajectory {png_out}", highlight=False)
+    console.print(f"outcome {json_out}\ntrajectory {png_out}\ntime plot {time_out}", highlight=False)
     if record:
         console.print(f"recording {record} (re-run it: locus check {record})", highlight=False)
     print(json.dumps(outcome.summary()))

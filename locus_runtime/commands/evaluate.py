@@ -1,6 +1,7 @@
 """`locus eval`: the batched benchmark — every controller on the same random environments."""
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from pathlib import Path
@@ -61,6 +62,20 @@ def evaluate(
     compensation: bool = typer.Option(
         True, "--compensation/--no-compensation",
         help="Express a re-used scan at the current pose with the motion since it was taken (default) or as seen."),
+    native_beams: Optional[int] = typer.Option(
+        None, help="Simulate the lidar's native beams (e.g. 360, the LDS-01's 1°) and min-pool them to the "
+                   "controller's rays as the robot's evaluator does; corruption is then per native beam. "
+                   "Default: cast the controller's rays directly."),
+    noise_std: float = typer.Option(0.0, help="Lidar range noise σ in metres (e.g. 0.01)."),
+    dropout: float = typer.Option(0.0, help="Probability a beam returns nothing (reads inf: max range), e.g. 0.05"),
+    spurious: float = typer.Option(0.0, help="Probability that a beam returns a random short range, e.g. 0.01."),
+    thrown_obstacle: bool = typer.Option(
+        False, "--thrown-obstacle/--no-thrown-obstacle",
+        help="Throw a circle into each robot's path at a random time (world.ThrownObstacle.for_world)."),
+    speckle_filter: bool = typer.Option(
+        True, "--speckle-filter/--no-speckle-filter",
+        help="Drop native returns no neighbouring beam confirms before pooling (lidar.despeckle), as the robot's "
+             "evaluator does (default); off only to measure what it is worth."),
 ):
     """Run every controller on the same environments (batched) and report safety, goal rate, timing."""
     import numpy as np
@@ -69,10 +84,12 @@ def evaluate(
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
     from locus_runtime import plots
+    from locus_runtime.config import ConfigError
     from locus_runtime.evaluation import run_episodes, sample_observations, time_decisions
+    from locus_runtime.lidar import native_lidar
     from locus_runtime.policy import make_policy
     from locus_runtime.profiles import load_profile
-    from locus_runtime.world import Worlds, load_scenario, paper_scenarios
+    from locus_runtime.world import ThrownObstacle, Worlds, load_scenario, paper_scenarios
 
     console = Console()
     if quick:
@@ -81,6 +98,21 @@ def evaluate(
     lidar_hz = prof.lidar.scan_hz if scan_hz is None else scan_hz
     if lidar_hz <= 0:
         raise typer.BadParameter(f"must be positive, got {lidar_hz}", param_hint="--scan-hz")
+    sensor, hints = None, {"native_beams": "--native-beams", "noise_std": "--noise-std", "dropout_rate": "--dropout",
+                           "spurious_rate": "--spurious"}
+    try:
+        if native_beams is not None:
+            sensor = native_lidar(prof.lidar, native_beams, noise_std, dropout, spurious)
+        elif noise_std or dropout or spurious:  # corruption of the controller's rays themselves
+            sensor_cfg = native_lidar(prof.lidar, prof.lidar.n_rays, noise_std, dropout, spurious)
+            prof = dataclasses.replace(prof, lidar=sensor_cfg)
+    except ConfigError as exc:
+        key = str(exc).split(":")[0]
+        raise typer.BadParameter(str(exc).split(": ", 1)[-1], param_hint=hints.get(key, key)) from None
+    throw = ThrownObstacle.for_world(prof.world, prof.v_max) if thrown_obstacle else None
+    sensor_info = {"native_beams": native_beams, "noise_std_m": noise_std, "dropout_rate": dropout,
+                   "spurious_rate": spurious, "speckle_filter": speckle_filter and native_beams is not None,
+                   "thrown_obstacle": dataclasses.asdict(throw) if throw else None}
     names = [c.strip() for c in controllers.split(",") if c.strip()]
     scenarios = [load_scenario(p) for p in scenario] if scenario else paper_scenarios(envs, seed, prof.world)
     results, episodes = {}, {}
@@ -92,9 +124,10 @@ def evaluate(
             task = bar.add_task(f"{name}: {len(scenarios)} envs", total=int(round(prof.episode_s / prof.control_dt)))
             torch.set_num_threads(threads)
             start = time.perf_counter()
-            ep = run_episodes(policy, Worlds(scenarios), prof, seed=seed, robot_radius=robot_radius,
-                              progress=lambda k, n: bar.update(task, completed=k + 1),
-                              scan_hz=lidar_hz, compensate=compensation)
+            ep = run_episodes(policy, Worlds(scenarios, throw_slot=throw is not None), prof, seed=seed,
+                              robot_radius=robot_radius, progress=lambda k, n: bar.update(task, completed=k + 1),
+                              scan_hz=lidar_hz, compensate=compensation, sensor=sensor, thrown=throw,
+                              sensor_rng=np.random.default_rng([seed, 1]), speckle_filter=speckle_filter)
             wall = time.perf_counter() - start
             bar.update(task, completed=bar.tasks[task].total)
             torch.set_num_threads(1)
@@ -102,13 +135,19 @@ def evaluate(
             torch.set_num_threads(threads)
             results[name] = {**ep.summary(), "decision_ms_p50": float(np.percentile(dt, 50)),
                              "decision_ms_p99": float(np.percentile(dt, 99)), "wall_s": wall,
-                             "scan_hz": lidar_hz, "stale_compensation": compensation}
+                             "scan_hz": lidar_hz, "stale_compensation": compensation, "sensor": sensor_info}
             episodes[name] = ep
     table = markdown_table(results)
     print(table)
     if lidar_hz * prof.control_dt < 1 - 1e-9:
         how = "re-expressed at the current pose" if compensation else "re-used as seen (--no-compensation)"
         console.print(f"lidar {lidar_hz:g} Hz, control {1 / prof.control_dt:g} Hz: stale scans {how}")
+    if native_beams is not None or noise_std or dropout or spurious or throw:
+        beams = f"{native_beams} native beams min-pooled to {prof.lidar.n_rays} rays" + (
+            ", speckle filter" if speckle_filter else ", no speckle filter") if native_beams else \
+            f"{prof.lidar.n_rays} rays cast directly"
+        console.print(f"lidar: {beams}; σ = {noise_std:g} m, {dropout:.1%} dropped, {spurious:.1%} spurious"
+                      + ("; thrown obstacle" if throw else ""))
     if json_path:
         json_path.parent.mkdir(parents=True, exist_ok=True)
         json_path.write_text(json.dumps(results, indent=2))

@@ -196,6 +196,8 @@ def check(
     tol_h: float = typer.Option(1e-4, help="tolerance on h (and h')"),
     tol_v: float = typer.Option(1e-4, help="tolerance on V (and V'), relative where |V| > 1"),
     tol_cmd: float = typer.Option(1e-4, help="tolerance on the command (m/s, rad/s)"),
+    figure: Optional[Path] = typer.Option(None, help="write the recorded h, V, mode, command and clearance "
+                                          "against time to this PNG (default: beside --json, <stem>_timeline.png)"),
 ):
     """Re-run the certificate evaluator + supervisor offline; exit 1 if they diverge from the recording."""
     from rich.progress import Progress
@@ -218,6 +220,10 @@ def check(
     report = {"source": str(path), "source_kind": src.kind, "checkpoint": str(ckpt), **report}
     if json_path is not None:
         rerun.write_json(report, json_path)
+    figure = figure or (json_path.with_name(json_path.stem + "_timeline.png") if json_path is not None else None)
+    if figure is not None:
+        _time_plot(src, session.robot, prof, figure, path.name)
+        typer.echo(f"time plot {figure}", err=True)
     brief = {k: report[k] for k in ("steps", "compared", "diverged", "h_range", "V_range", "modes", "kind")}
     typer.echo(json.dumps(brief))
     for d in report["differences"][:5]:
@@ -225,6 +231,24 @@ def check(
     if report["diverged"]:
         typer.secho(f"{report['diverged']} of {report['compared']} compared steps diverged", fg="red", err=True)
         raise typer.Exit(1)
+
+
+def _time_plot(src, robot: str, prof, figure: Path, title: str) -> None:
+    """The recording's own h, V, mode, command and (simulated) clearance against their stamps."""
+    from locus_runtime import messages
+    from locus_runtime.plots import Timeline, time_plot
+
+    wanted = {"locus_msgs/msg/CertificateState": "certificates", "locus_msgs/msg/ModeState": "mode",
+              "locus_msgs/msg/SimStatus": "sim_status"}
+    topics = {t: wanted[s.typename] for t, s in src.summary().topics.items()
+              if s.typename in wanted and (src.kind != "locus" or t.startswith(f"/{robot}/"))}
+    timeline = Timeline()
+    for msg in src.messages(list(topics)):
+        try:
+            timeline.add(topics[msg.topic], messages.decode(msg.data, msg.typename))
+        except messages.DecodeError:
+            continue
+    time_plot(figure, timeline, f"{title}: h, V, mode, command, clearance", clearance_floor=prof.robot_radius)
 
 
 @bench_app.command("record")

@@ -35,6 +35,9 @@ RobotOpt = typer.Option(None, "--robot", help="robot namespace (default: the mos
 SecureOpt = typer.Option(None, "--secure", help="a `locus certs init` folder: mutual TLS, one identity per "
                          "process, access control at the router (docs/security.md)")
 EndpointOpt = typer.Option(None, "--endpoint", help="router endpoint tcp/host:port (default: from the running graph)")
+ViewOpt = typer.Option(False, "--view", help="also serve the robot to Foxglove (`locus view`, its own process) "
+                       "on ws://127.0.0.1:VIEW_PORT")
+ViewPortOpt = typer.Option(8765, "--view-port", help="the viewer's WebSocket port (with --view)")
 
 
 @app.command()
@@ -51,6 +54,8 @@ def sim(
     record: Optional[Path] = typer.Option(None, help="record the whole bus to this MCAP file (`locus check` re-runs it)"),
     verbose: bool = typer.Option(False, "-v", "--verbose", help="stream every node's log lines"),
     secure: Optional[Path] = SecureOpt,
+    view: bool = ViewOpt,
+    view_port: int = ViewPortOpt,
 ):
     """Drive the simulated robot to its goal across the real node processes; print and save the outcome."""
     from locus_runtime.commands.episode import resolve_checkpoint, run_episode  # noqa: PLC0415
@@ -72,7 +77,8 @@ def sim(
     sc = load_scenario(g.scenario)
     run_dir = out or Path("runs") / "sim" / f"{sc.name}-{time.strftime('%Y%m%d-%H%M%S')}"
     run_episode(g, profile, sc, timeout or profile.episode_s, run_dir, checkpoint=ckpt, headless=headless,
-                verbose=verbose, record=record, json_path=json_path, png=png, secure=secure)
+                verbose=verbose, record=record, json_path=json_path, png=png, secure=secure,
+                view_port=view_port if view else None)
 
 
 @app.command()
@@ -85,6 +91,8 @@ def launch(
     endpoint: Optional[str] = typer.Option(None, "--endpoint", help="a host without the router: reach it here, "
                                            "tcp/ROBOT_IP:7447 (default: hosts.<host>.connect)"),
     secure: Optional[Path] = SecureOpt,
+    view: bool = ViewOpt,
+    view_port: int = ViewPortOpt,
 ):
     """Start the router and every node of GRAPH (or one host's share), stream their logs; Ctrl-C stops them cleanly."""
     from locus_runtime.launcher import Launcher  # noqa: PLC0415
@@ -106,6 +114,11 @@ def launch(
              else f"connected to the router at {launcher.endpoint}")
     print(f"[launcher] robot {g.robot}{f' host {host}' if host else ''}: {where}; pids {launcher.pids()}; "
           "Ctrl-C to stop", file=sys.stderr, flush=True)
+    viewer = None
+    if view:
+        from locus_runtime.commands.view import start_viewer  # noqa: PLC0415
+
+        viewer = start_viewer(g.robot, launcher.endpoint, launcher.graph_path, port=view_port, secure=secure)
     try:
         while not stop.wait(0.2):
             launcher.dead()  # reports each node that exits, with its code
@@ -113,6 +126,10 @@ def launch(
                 print("[launcher] every node has exited", file=sys.stderr)
                 break
     finally:
+        if viewer is not None:
+            from locus_runtime.commands.view import stop_viewer  # noqa: PLC0415
+
+            stop_viewer(viewer)
         codes = launcher.stop()
         print(f"[launcher] stopped: {codes}", file=sys.stderr, flush=True)
 
@@ -199,19 +216,85 @@ def topic_hz(topic: str = typer.Argument(...), window: float = typer.Option(1.0,
             pass
 
 
+class DiagnosticsWatch:
+    """The latest DiagnosticStatus per node heard on `diagnostics` (validated like any node's input)."""
+
+    def __init__(self, bus):
+        self.statuses: dict = {}
+        self.cond = threading.Condition()
+        self.started = time.monotonic()
+        bus.subscribe("diagnostics", self.on_sample)
+
+    def on_sample(self, raw) -> None:
+        from locus_runtime import validation  # noqa: PLC0415
+        from locus_runtime.bus import TOPICS  # noqa: PLC0415
+
+        try:
+            msg = raw.decode(TOPICS["diagnostics"])
+            validation.check(msg)
+        except ValueError:
+            return
+        with self.cond:
+            self.statuses.update({status.name: status for status in msg.status})
+            self.cond.notify_all()
+
+    def wait(self, names) -> dict:
+        """Statuses of `names`, waiting at most one report period (plus slack) since the watch began."""
+        from locus_runtime import diagnostics  # noqa: PLC0415
+
+        deadline = self.started + diagnostics.PERIOD_S + 0.5
+        with self.cond:
+            self.cond.wait_for(lambda: set(names) <= set(self.statuses), timeout=max(0.0, deadline - time.monotonic()))
+            return dict(self.statuses)
+
+
+def _print_drops(statuses: dict) -> None:
+    """`locus nodes --drops`: one row per node and input topic, the malformed ones by reason."""
+    from rich.console import Console  # noqa: PLC0415
+    from rich.table import Table  # noqa: PLC0415
+
+    from locus_runtime import diagnostics  # noqa: PLC0415
+
+    table = Table("node", "topic", "received", "malformed", "dropped", "reasons", title="input per node and topic")
+    for name, status in sorted(statuses.items()):
+        for topic, c in sorted(diagnostics.counts(status).items()):
+            reasons = ", ".join(f"{r} {n}" for r, n in sorted(diagnostics.reasons(c).items()))
+            table.add_row(name, topic, str(c.get("received", 0)), str(c.get("malformed", 0)), str(c.get("dropped", 0)),
+                          reasons, style="yellow" if reasons or c.get("dropped") else None)
+    Console().print(table)
+
+
 @app.command()
-def nodes(robot: Optional[str] = RobotOpt, endpoint: Optional[str] = EndpointOpt):
-    """Nodes alive on the bus (from their liveliness tokens) and the fault monitor's e-stop state."""
+def nodes(robot: Optional[str] = RobotOpt, endpoint: Optional[str] = EndpointOpt,
+          drops: bool = typer.Option(False, "--drops", help="a table of every node's inputs: received, malformed "
+                                     "by reason, dropped")):
+    """Nodes alive on the bus (from their liveliness tokens) with the input they received and dropped (their
+    `diagnostics`), and the fault monitor's e-stop state."""
+    from locus_runtime import diagnostics  # noqa: PLC0415
     from locus_runtime.commands.estop import describe, read_state  # noqa: PLC0415
 
     with _bus(robot, endpoint) as bus:
+        watch = DiagnosticsWatch(bus)
         alive = bus.alive_nodes()
         state = read_state(bus, timeout_s=1.0)
+        statuses = watch.wait(alive)
+    width = max([len(n) for n in alive] + [4])
+    if alive:
+        print(f"{'NODE':{width}s} {'RECEIVED':>9s} {'DROPPED':>8s}  STATUS")
     for name in alive:
-        print(name)
+        status = statuses.get(name)
+        if status is None:  # e.g. the recorder: not a Node, no diagnostics
+            print(f"{name:{width}s} {'-':>9s} {'-':>8s}")
+            continue
+        c = diagnostics.counts(status)
+        received = sum(t.get("received", 0) for t in c.values())
+        dropped = diagnostics.drops(c)
+        print(f"{name:{width}s} {received:9d} {sum(dropped.values()):8d}  {status.message}")
     if not alive:
         print("no nodes alive", file=sys.stderr)
     print(describe(state) if state is not None else "e-stop: unknown (no fault monitor heard)")
+    if drops:
+        _print_drops({n: s for n, s in statuses.items() if n in alive})
 
 
 @app.command()
@@ -237,11 +320,13 @@ def bench_latency(
     checkpoint: Optional[Path] = typer.Option(None, help="checkpoint (default: the shipped one, else untrained weights)"),
     json_path: Optional[Path] = typer.Option(None, "--json", help="write the numbers as JSON"),
     record: Optional[Path] = typer.Option(None, help="run the graph with its recorder writing this MCAP file"),
+    view: bool = typer.Option(False, "--view", help="with `locus view` bridging the graph and a Foxglove client "
+                              "subscribed to every channel (needs the `websockets` package, dev extra)"),
 ):
     """Scan published → motor bridge holding the resulting command, across the real processes."""
     from tools.bench_latency import run  # noqa: PLC0415
 
-    result = run(samples=samples, rate_hz=rate, checkpoint=checkpoint, record=record)
+    result = run(samples=samples, rate_hz=rate, checkpoint=checkpoint, record=record, view=view)
     print(json.dumps({k: v for k, v in result.items() if k != "all_ms"}, indent=2))
     if json_path:
         json_path.parent.mkdir(parents=True, exist_ok=True)
