@@ -355,7 +355,12 @@ class Node:
     """Base of every LOCUS process. Subclasses set `Params`, override `setup` and optionally `tick`."""
 
     Params: type = NoParams
-    rate_hz: float = 0.0  # > 0: `tick()` runs periodically on the node's clock
+
+    @property
+    def rate_hz(self) -> float:
+        """> 0: `tick()` runs periodically on the node's clock. Its Params' `rate_hz` where it has one;
+        a node whose rate is not a parameter sets `rate_hz` on its class instead."""
+        return getattr(self.params, "rate_hz", 0.0)
 
     def __init__(self, graph: GraphConfig, name: str, endpoint: str | None = None):
         from locus_runtime.profiles import load_profile  # noqa: PLC0415

@@ -1,8 +1,8 @@
-"""The controller interface shared by LOCUS, every baseline, the benchmark and the nodes.
+"""The controller interface shared by LOCUS, every baseline, the benchmark and the nodes; and LOCUS.
 
 A policy maps a batch of observations to commands. `idx` names which robots (environments) the
 rows are, so a policy with per-robot memory (LOCUS's mode state) keeps it across calls while
-finished robots drop out of the batch.
+finished robots drop out of the batch. Controllers by name: `locus_runtime.controllers`.
 """
 from __future__ import annotations
 
@@ -65,12 +65,3 @@ class LocusPolicy:
         self.state.put(idx, sub)
         self.last = (vals, decision)
         return decision.u
-
-
-def make_policy(name: str, profile: RobotProfile, checkpoint=None) -> Policy:
-    """Controller by name: `locus` (others are registered by `locus_runtime.baselines`)."""
-    if name == "locus":
-        return LocusPolicy(profile, checkpoint)
-    from locus_runtime import baselines  # noqa: PLC0415 - optional heavy deps (cvxpy, sb3)
-
-    return baselines.make(name, profile, checkpoint)

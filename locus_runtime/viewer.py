@@ -31,7 +31,6 @@ from foxglove.websocket import (Capability, PlaybackCommand, PlaybackControlRequ
 
 from locus_runtime import messages
 from locus_runtime.bus import TOPICS, Bus, RawSample
-from locus_runtime.commands.view import DEFAULT_HOST, DEFAULT_PORT  # Foxglove's default port (no heavy imports there)
 from locus_runtime.recorder import key_to_topic
 from locus_runtime.viewer_scene import Scenes
 
@@ -50,7 +49,7 @@ def schema_text(typename: str) -> str | None:
 class FoxgloveServer:
     """One WebSocket server with its own foxglove Context: raw CDR channels by topic, scene channels."""
 
-    def __init__(self, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT, name: str = "locus",
+    def __init__(self, host: str, port: int, name: str = "locus",
                  playback_range: tuple[int, int] | None = None, listener: ServerListener | None = None):
         self.context = foxglove.Context()
         self.server = foxglove.start_server(name=name, host=host, port=port, context=self.context,
@@ -231,7 +230,7 @@ class _Playback(ServerListener):
 class Replayer:
     """Serve a recording (or ROS 2 bag) through a FoxgloveServer at its recorded pace, with timeline control."""
 
-    def __init__(self, source, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT, rate: float = 1.0,
+    def __init__(self, source, host: str, port: int, rate: float = 1.0,
                  loop: bool = False, scenes: Scenes | None = None, log: Callable[[str], None] | None = None):
         summary = source.summary()
         if summary.start_ns is None:

@@ -37,10 +37,6 @@ class Params:
 class FaultMonitor(Node):
     Params = Params
 
-    @property
-    def rate_hz(self) -> float:
-        return self.params.rate_hz
-
     def setup(self) -> None:
         unknown = sorted(set(self.params.topics) - set(TOPICS))
         if unknown:

@@ -7,15 +7,16 @@ command's (`cmd_source`) loses its liveliness (a killed node's session ends at o
 time — when neither the clock nor a command has moved for `clock_timeout_s` of wall time (a dead
 router freezes the sim clock this node ticks on, which would otherwise freeze its watchdog too).
 
-Command guard (when the graph has the `cmd_source` node, normally the supervisor): a cmd_vel is
-taken only if (1) its Zenoh source info names the session that declared itself as that node
-(`Bus.watch_identity`; none or several claimants: nothing passes), and (2) with `cbf_filter`, it
-is allowed by the certificate of the scan it is stamped with (`command_filter.check_command`: the
-CBF condition, or the least-violating candidate; zero always). Samples of two topics may arrive out
-of order, so a command waits up to `certificate_wait_s` for its certificate. Anything else replaces
-the held command by zero, is counted per reason (`command_guard` in the shutdown log) and raised as
-a Fault (REJECT_FAULT, or MISSING_FAULT when only the certificate is missing), cleared after
-`reject_clear_s` without rejections. Source info
+Command guard (when the graph has the `cmd_source` node, normally the supervisor;
+`command_filter.CommandGuard` decides, this node feeds it and acts): a cmd_vel is taken only if (1)
+its Zenoh source info names the session that declared itself as that node (`Bus.watch_identity`;
+none or several claimants: nothing passes), and (2) with `cbf_filter`, it is allowed by the
+certificate of the scan it is stamped with (`command_filter.check_command`: the CBF condition, or the
+least-violating candidate; zero always). A command waits up to `certificate_wait_s` for its
+certificate (topics may arrive out of order). Anything else replaces the held command by zero, is
+counted per reason (`command_guard` in the shutdown log) and raised as a Fault (`motor/command_rejected`,
+or `motor/certificate_missing` when only the certificate is missing), cleared after `reject_clear_s`
+without rejections. Source info
 is what the publisher claims: see docs/runtime.md for what this does and does not stop.
 
 Every command it holds is published on `wheel_cmd` with the stamp of the scan it derives from and
@@ -40,7 +41,6 @@ from __future__ import annotations
 import math
 import threading
 import time
-from collections import Counter, OrderedDict
 from dataclasses import dataclass
 from typing import Callable, Literal, Protocol
 
@@ -49,17 +49,13 @@ import numpy as np
 from locus_runtime import messages as m
 from locus_runtime import opencr as oc
 from locus_runtime import wheel_link
-from locus_runtime.command_filter import Certificate, check_command
+from locus_runtime.command_filter import FAULT_ERROR, Certificate, CommandGuard
 from locus_runtime.config import ConfigError
 from locus_runtime.dynamics import wheel_speeds
 from locus_runtime.node import GraphConfig, Node, node_params
 from locus_runtime.opencr_link import OpenCRBackend, write_stop
 
 SERIAL_FAULT = "motor/serial_error"
-REJECT_FAULT = "motor/command_rejected"  # ERROR: a sender that is not cmd_source, or a CBF-violating command
-MISSING_FAULT = "motor/certificate_missing"  # WARN: the command's certificate never arrived (a lost sample)
-FAULT_WARN, FAULT_ERROR = 1, 2  # locus_msgs/Fault severities: only ERROR latches the e-stop
-STAMP_TOL_S = 1e-3  # a command's stamp matches its certificate's to float precision; scans are >= 10 ms apart
 
 
 @dataclass(frozen=True)
@@ -138,10 +134,6 @@ class SimBackend:
 class MotorBridge(Node):
     Params = Params
 
-    @property
-    def rate_hz(self) -> float:
-        return self.params.rate_hz
-
     def setup(self) -> None:
         self.cmd = np.zeros(2)
         self.cmd_t = None  # clock time the command was received
@@ -155,42 +147,40 @@ class MotorBridge(Node):
         self.epoch = 0  # the backend connection the held command belongs to
         self.pub = self.publisher("wheel_cmd", block=True)
         self.pub_fault = self.publisher("faults", block=True)
-        self.backend: Backend = SimBackend(wheel_link.cable_path(self.graph.robot, self.bus.endpoint), self.profile,
-                                           lambda: self.source_stamp)
         self.cmd_mono = -math.inf  # wall (monotonic) time of the last command taken or refused
+        if self.params.backend == "opencr":
+            self.ticks = (oc.TickUnwrapper(), oc.TickUnwrapper())
+            self.pub_state = {k: self.publisher(k) for k in ("wheel_state", "imu", "battery")}
+            hold_s = self.params.cmd_timeout_s + 2.0 / self.params.rate_hz  # the node re-sends at rate_hz
+            self.backend: Backend = OpenCRBackend(self.params, self.profile, hold_s, self.clock.now, self.log)
+        else:
+            self.backend = SimBackend(wheel_link.cable_path(self.graph.robot, self.bus.endpoint), self.profile,
+                                      lambda: self.source_stamp)
         self.watch_estop_source()
         self.setup_guard()
         self.subscribe("cmd_vel", self.on_cmd)
         self.subscribe("estop", self.on_estop)
         if self.graph.use_sim_time:
             threading.Thread(target=self.watch_wall_clock, name="wall-watchdog", daemon=True).start()
-        if self.params.backend == "opencr":
-            self.ticks = (oc.TickUnwrapper(), oc.TickUnwrapper())
-            self.pub_state = {k: self.publisher(k) for k in ("wheel_state", "imu", "battery")}
-            hold_s = self.params.cmd_timeout_s + 2.0 / self.params.rate_hz  # the node re-sends at rate_hz
-            self.backend = OpenCRBackend(self.params, self.profile, hold_s, self.clock.now, self.log)
 
     def setup_guard(self) -> None:
-        self.guard = self.params.cmd_source in self.graph.nodes
-        self.source_zids: set[str] = set()  # sessions declaring themselves as cmd_source
-        self.certs: OrderedDict[float, Certificate] = OrderedDict()  # scan stamp (s) → its certificate
-        self.rejected: Counter[str] = Counter()
-        self.reject_t: dict[str, float] = {}  # fault code → clock time of its last rejection, while raised
-        self.pending = None  # (msg, raw) of a command whose certificate has not arrived yet
-        self.pending_t = 0.0
-        if not self.guard:
+        self.guard = None
+        if self.params.cmd_source not in self.graph.nodes:
             self.log("command_guard_off", level="warn", reason=f"the graph has no node {self.params.cmd_source!r}: "
                      "cmd_vel is taken from any sender, unchecked")
             return
-        self.bus.watch_identity(self.params.cmd_source, self.on_identity)
-        if self.params.cbf_filter:
+        p = self.params
+        self.guard = CommandGuard(self.profile.controller.alpha_h, (self.profile.v_max, self.profile.omega_max),
+                                  p.certificate_history, p.certificate_wait_s, p.reject_clear_s, p.cbf_filter)
+        self.bus.watch_identity(p.cmd_source, self.on_identity)
+        if p.cbf_filter:
             self.subscribe("certificates", self.on_certificate)
 
     def on_identity(self, zid: str, alive: bool) -> None:
         with self.lock:
-            (self.source_zids.add if alive else self.source_zids.discard)(zid)
-            self.log("cmd_source", level="info" if len(self.source_zids) == 1 else "warn",
-                     source=self.params.cmd_source, sessions=sorted(self.source_zids))
+            self.guard.identity(zid, alive)
+            self.log("cmd_source", level="info" if len(self.guard.sessions) == 1 else "warn",
+                     source=self.params.cmd_source, sessions=sorted(self.guard.sessions))
             if not alive:
                 self.apply()
 
@@ -228,110 +218,60 @@ class MotorBridge(Node):
         now, limit = time.monotonic(), self.params.clock_timeout_s
         return now - self.clock.updated_mono > limit and now - self.cmd_mono > limit
 
-    def on_certificate(self, msg, raw) -> None:
-        stamp = m.stamp_seconds(msg.header.stamp)
-        self.certs[stamp] = Certificate.from_msg(msg)
-        while len(self.certs) > self.params.certificate_history:
-            self.certs.popitem(last=False)
-        if self.pending is not None and self.certificate_for(self.pending[0]) is not None:
-            msg_cmd, raw_cmd = self.pending
-            self.pending = None
-            self.decide(msg_cmd, raw_cmd)
-
-    def certificate_for(self, msg) -> Certificate | None:
-        """The certificate of the scan `msg` is stamped with. Matched within STAMP_TOL_S, not exactly:
-        the supervisor re-stamps through a float, which moves a wall-clock stamp by up to ~0.2 µs."""
-        stamp = m.stamp_seconds(msg.header.stamp)
-        near = min(self.certs, key=lambda t: abs(t - stamp), default=None)
-        return self.certs[near] if near is not None and abs(near - stamp) <= STAMP_TOL_S else None
-
-    def check_source(self, raw) -> tuple[str, str]:
-        """(kind, detail) of why the sender may not command the wheels; ('', '') if it may."""
-        source = self.params.cmd_source
-        if raw.source_zid is None:
-            return "unidentified", "cmd_vel carries no source info"
-        if raw.source_zid not in self.source_zids:
-            return "wrong_sender", f"sender {raw.source_zid} is not {source} ({sorted(self.source_zids)})"
-        if len(self.source_zids) > 1:
-            return "ambiguous_source", f"{len(self.source_zids)} sessions claim to be {source}"
-        return "", ""
-
-    def check_cbf(self, v: float, w: float, msg) -> tuple[str, str]:
-        """(kind, detail) of why the certificate of the command's scan refuses it; ('', '') if it allows it."""
-        cert = self.certificate_for(msg)
-        if cert is None:
-            return "no_certificate", f"no certificate for the scan at {m.stamp_seconds(msg.header.stamp):.3f}"
-        verdict = check_command((v, w), cert, self.profile.controller.alpha_h,
-                                (self.profile.v_max, self.profile.omega_max))
-        return ("", "") if verdict.accepted else ("cbf", verdict.reason)
-
-    def refuse(self, kind: str, reason: str, msg=None) -> None:
-        """The command is replaced by zero, counted and raised as a fault (once per burst). `msg`: the
-        supervisor's own command, whose zero then stands for its scan (sim_world's lockstep waits for it)."""
-        self.rejected[kind] += 1
-        self.cmd, self.cmd_t, self.limited = np.zeros(2), self.clock.now(), False
-        self.cmd_mono = time.monotonic()
-        if msg is not None:
-            self.source_stamp = m.stamp_seconds(msg.header.stamp)
-        code, severity = (MISSING_FAULT, FAULT_WARN) if kind == "no_certificate" else (REJECT_FAULT, FAULT_ERROR)
-        if code not in self.reject_t:
-            self.log("command_rejected", level="error" if severity == FAULT_ERROR else "warn", kind=kind,
-                     reason=reason)
-            self.pub_fault.put(m.fault(self.clock.now(), self.name, code, reason, True, severity=severity))
-        self.reject_t[code] = self.clock.now()
-        self.apply()
-
-    def clear_rejection(self) -> None:
-        now = self.clock.now()
-        for code in [c for c, t in self.reject_t.items() if now - t > self.params.reject_clear_s]:
-            del self.reject_t[code]
-            severity = FAULT_WARN if code == MISSING_FAULT else FAULT_ERROR
-            self.log("command_rejected_cleared", code=code, rejected=dict(self.rejected))
-            self.pub_fault.put(m.fault(now, self.name, code, f"none for {self.params.reject_clear_s} s "
-                                       f"({sum(self.rejected.values())} rejected so far)", False, severity=severity))
-
-    def expire_pending(self, superseded: bool = False) -> None:
-        """A command still waiting for its certificate is refused once a newer one or the wait ends it."""
-        if self.pending is None:
-            return
-        msg, raw = self.pending
-        if superseded or self.clock.now() - self.pending_t > self.params.certificate_wait_s:
-            self.pending = None
-            self.decide(msg, raw)
-
     def sync_epoch(self) -> None:
         """A (re)connected device starts from zero: the held command is dropped until a fresh one arrives."""
         if self.backend.epoch != self.epoch:
             self.epoch = self.backend.epoch
             self.cmd_t = None
 
+    def on_certificate(self, msg, raw) -> None:
+        ready = self.guard.add_certificate(m.stamp_seconds(msg.header.stamp), Certificate.from_msg(msg))
+        if ready is not None:
+            self.decide(*ready)
+
     def on_cmd(self, msg, raw) -> None:
         v, w = m.twist_command(msg)
         if not (math.isfinite(v) and math.isfinite(w)):
             raise ValueError("non-finite cmd_vel")
         self.sync_epoch()
-        if not self.guard:
+        if self.guard is None:
             self.take(msg, raw)
             return
-        kind, reason = self.check_source(raw)
+        kind, reason = self.guard.source_problem(raw.source_zid)
         if kind:
             self.refuse(kind, reason)
             return
-        self.expire_pending(superseded=True)
-        if self.params.cbf_filter and (v, w) != (0.0, 0.0) and self.certificate_for(msg) is None:
-            # samples of different topics may arrive out of order: wait (briefly) for the certificate
-            self.pending, self.pending_t = (msg, raw), self.clock.now()
+        superseded = self.guard.expire(self.clock.now(), superseded=True)
+        if superseded is not None:
+            self.decide(*superseded)
+        stamp = m.stamp_seconds(msg.header.stamp)
+        if self.guard.must_wait((v, w), stamp):  # topics may arrive out of order: wait briefly for its certificate
+            self.guard.wait(stamp, (msg, raw), self.clock.now())
             return
         self.decide(msg, raw)
 
     def decide(self, msg, raw) -> None:
         """A command from the named source: taken if its certificate allows it (or the filter is off)."""
-        v, w = m.twist_command(msg)
-        kind, reason = self.check_cbf(v, w, msg) if self.params.cbf_filter and (v, w) != (0.0, 0.0) else ("", "")
+        kind, reason = self.guard.cbf_problem(m.twist_command(msg), m.stamp_seconds(msg.header.stamp))
         if kind:
             self.refuse(kind, reason, msg)
         else:
             self.take(msg, raw)
+
+    def refuse(self, kind: str, reason: str, msg=None) -> None:
+        """The command is replaced by zero, counted and raised as a fault (once per burst). `msg`: the
+        supervisor's own command, whose zero then stands for its scan (sim_world's lockstep waits for it)."""
+        self.cmd, self.cmd_t, self.limited = np.zeros(2), self.clock.now(), False
+        self.cmd_mono = time.monotonic()
+        if msg is not None:
+            self.source_stamp = m.stamp_seconds(msg.header.stamp)
+        fault = self.guard.reject(kind, self.clock.now())
+        if fault is not None:
+            code, severity = fault
+            self.log("command_rejected", level="error" if severity == FAULT_ERROR else "warn", kind=kind,
+                     reason=reason)
+            self.pub_fault.put(m.fault(self.clock.now(), self.name, code, reason, True, severity=severity))
+        self.apply()
 
     def take(self, msg, raw) -> None:
         u = self.profile.clip(np.array(m.twist_command(msg)))
@@ -360,7 +300,7 @@ class MotorBridge(Node):
             return "no e-stop heartbeat"
         if self.estop_zids is not None and self.estop_seen and not self.estop_zids:
             return f"estop: {self.params.estop_source} lost"
-        if self.guard and not self.source_zids:
+        if self.guard is not None and not self.guard.sessions:
             return f"watchdog: {self.params.cmd_source} offline"
         if self.cmd_t is None or now - self.cmd_t > self.params.cmd_timeout_s:
             return "watchdog: cmd_vel stale"
@@ -385,9 +325,16 @@ class MotorBridge(Node):
         self.pub.put(msg)
 
     def tick(self) -> None:
-        self.expire_pending()
+        now = self.clock.now()
+        expired = self.guard.expire(now) if self.guard is not None else None
+        if expired is not None:
+            self.decide(*expired)
         self.apply()
-        self.clear_rejection()
+        for code, severity in self.guard.clear(now) if self.guard is not None else ():
+            rejected = dict(self.guard.rejected)
+            self.log("command_rejected_cleared", code=code, rejected=rejected)
+            self.pub_fault.put(m.fault(now, self.name, code, f"none for {self.params.reject_clear_s} s "
+                                       f"({sum(rejected.values())} rejected so far)", False, severity=severity))
         if isinstance(self.backend, OpenCRBackend):
             while self.backend.readings:
                 self.publish_state(*self.backend.readings.popleft())
@@ -409,8 +356,8 @@ class MotorBridge(Node):
         self.pub_fault.put(m.fault(t, self.name, SERIAL_FAULT, message, not ok))
 
     def teardown(self) -> None:
-        if hasattr(self, "rejected"):
-            self.log("command_guard", guard=self.guard, rejected=dict(self.rejected))
+        if getattr(self, "guard", None) is not None:
+            self.log("command_guard", guard=True, rejected=dict(self.guard.rejected))
         if hasattr(self, "backend"):
             self.backend.send(0.0, 0.0, self.epoch)
             self.backend.close()

@@ -29,10 +29,6 @@ class Params:
 class Supervisor(Node):
     Params = Params
 
-    @property
-    def rate_hz(self) -> float:
-        return self.params.rate_hz
-
     def setup(self) -> None:
         self.controller = HybridController(self.profile)
         self.state = HybridState.initial(1)

@@ -7,16 +7,16 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
-from locus_runtime.baselines import NAMES, make
 from locus_runtime.baselines.dwa import DWAConfig, DWAPolicy
 from locus_runtime.baselines.mpc import MPCPolicy
 from locus_runtime.baselines.ppo import PPOPolicy
 from locus_runtime.baselines.state_cbf import StateCBFPolicy
 from locus_runtime.certificates import StateCertificates, metadata_for, save_checkpoint
 from locus_runtime.cli import app
+from locus_runtime.controllers import BASELINES, NAMES, make_policy
 from locus_runtime.dynamics import arc_motion
 from locus_runtime.evaluation import observe, run_episodes
-from locus_runtime.policy import Observation, make_policy
+from locus_runtime.policy import Observation
 from locus_runtime.world import Worlds, load_scenario, paper_scenarios
 
 torch.set_num_threads(1)
@@ -54,11 +54,11 @@ def within_limits(u, profile) -> bool:
             and np.all(u[:, 0] <= profile.v_max + 1e-9) and np.all(np.abs(u[:, 1]) <= profile.omega_max + 1e-9))
 
 
-@pytest.mark.parametrize("name", NAMES)
+@pytest.mark.parametrize("name", BASELINES)
 def test_batch_commands_respect_limits(name, paper, batch, state_checkpoint, ppo_checkpoint):
     obs, idx = batch
     ckpt = {"ppo": ppo_checkpoint, "state_cbf": state_checkpoint}.get(name)
-    policy = make(name, paper, ckpt)
+    policy = make_policy(name, paper, ckpt)
     policy.reset(len(idx), 0)
     for _ in range(2):
         u = policy.act(obs, idx)
@@ -71,7 +71,7 @@ def test_batch_commands_respect_limits(name, paper, batch, state_checkpoint, ppo
 
 def test_unknown_name_lists_controllers(paper):
     with pytest.raises(ValueError, match="mpc"):
-        make("nope", paper)
+        make_policy("nope", paper)
 
 
 def test_mpc_falls_back_safely_when_infeasible(paper):
@@ -117,7 +117,7 @@ def test_mpc_command_stays_in_free_ellipse(paper, batch):
 
 @pytest.mark.parametrize("name", ["mpc", "dwa"])
 def test_model_based_baselines_thread_the_gap(name, paper):
-    ep = run_episodes(make(name, paper), Worlds([load_scenario("two_boxes")]), paper, seed=0)
+    ep = run_episodes(make_policy(name, paper), Worlds([load_scenario("two_boxes")]), paper, seed=0)
     assert ep.reached[0] and not ep.collided[0]
 
 
@@ -187,7 +187,7 @@ def test_ppo_refuses_a_profile_with_other_inputs(paper, ppo_checkpoint):
 def test_tiny_eval_runs_all_five(paper, prior_checkpoint, state_checkpoint, ppo_checkpoint):
     worlds = paper_scenarios(3, 11, paper.world)
     ckpts = {"locus": prior_checkpoint, "state_cbf": state_checkpoint, "ppo": ppo_checkpoint}
-    for name in ("locus", *NAMES):
+    for name in NAMES:
         ep = run_episodes(make_policy(name, paper, ckpts.get(name)), Worlds(worlds), paper, seed=0, episode_s=1.5)
         s = ep.summary()
         assert s["episodes"] == 3 and 0 <= s["safety_rate"] <= 1 and len(ep.step_s) > 0
@@ -198,7 +198,7 @@ def test_train_ppo_command_writes_policy_and_record(tmp_path, paper):
     assert res.exit_code == 0, res.output
     meta = json.loads((tmp_path / "ppo.json").read_text())
     assert meta["seed"] == 3 and meta["timesteps"] >= 512 and "--timesteps 512" in meta["command"]
-    assert within_limits(make("ppo", paper, tmp_path / "ppo.zip").act(
+    assert within_limits(make_policy("ppo", paper, tmp_path / "ppo.zip").act(
         Observation(np.full((1, 32, 2), 20.0), np.array([[1.0, 1.0]]), np.zeros((1, 3)), np.zeros((1, 2))),
         np.array([0])), paper)
 
@@ -225,4 +225,4 @@ def test_shipped_ppo_policy_and_its_record(paper):
     assert meta["command"].startswith("locus train-ppo") and meta["timesteps"] >= 1_000_000
     assert meta["seed"] == 0 and meta["world_seed"] is not None
     obs = Observation(np.full((2, 32, 2), 20.0), np.array([[3.0, 0.0], [0.0, -3.0]]), np.zeros((2, 3)), np.zeros((2, 2)))
-    assert within_limits(make("ppo", paper).act(obs, np.arange(2)), paper)
+    assert within_limits(make_policy("ppo", paper).act(obs, np.arange(2)), paper)

@@ -11,7 +11,8 @@ import pytest
 
 from locus_runtime import messages as m
 from locus_runtime.bus import TOPICS, Bus
-from locus_runtime.command_filter import ACCEPT_CBF, ACCEPT_LEAST, ACCEPT_ZERO, Certificate, check_command
+from locus_runtime.command_filter import (ACCEPT_CBF, ACCEPT_LEAST, ACCEPT_ZERO, FAULT_ERROR, FAULT_WARN,
+                                          MISSING_FAULT, REJECT_FAULT, Certificate, CommandGuard, check_command)
 from locus_runtime.launcher import Launcher
 from locus_runtime.node import load_graph
 from locus_runtime.profiles import load_profile
@@ -63,6 +64,45 @@ def test_certificate_from_message_is_validated():
     msg.h_next = np.array([-0.5])
     with pytest.raises(ValueError, match="candidates"):
         Certificate.from_msg(msg)
+
+
+def test_the_guard_takes_only_the_one_named_sender():
+    guard = CommandGuard(0.3, SCALE)
+    assert guard.source_problem(None)[0] == "unidentified"
+    assert guard.source_problem("aa")[0] == "wrong_sender"  # nobody declared yet
+    guard.identity("aa", True)
+    assert guard.source_problem("aa") == ("", "") and guard.source_problem("bb")[0] == "wrong_sender"
+    guard.identity("bb", True)  # a second claimant: nothing passes
+    assert guard.source_problem("aa")[0] == "ambiguous_source"
+    guard.identity("bb", False)
+    assert guard.source_problem("aa") == ("", "")
+
+
+def test_a_command_waits_for_its_certificate_then_is_decided_once():
+    guard = CommandGuard(0.3, SCALE, history=2, wait_s=0.05)
+    assert guard.must_wait((0.5, 0.0), 10.0) and not guard.must_wait((0.0, 0.0), 10.0)
+    guard.wait(10.0, "cmd@10", now=0.0)
+    assert guard.expire(0.04) is None  # still waiting
+    assert guard.add_certificate(9.9, cert(-1.0, [-1.0] * 5)) is None  # another scan's
+    assert guard.add_certificate(10.0 + 2e-7, cert(-1.0, [-1.0] * 5)) == "cmd@10"  # its own (float re-stamp)
+    assert guard.expire(1.0) is None and guard.cbf_problem((0.5, 0.0), 10.0) == ("", "")
+    guard.add_certificate(10.1, cert(-1.0, [-1.0] * 5))  # history 2: 9.9 is forgotten
+    assert guard.cbf_problem((0.5, 0.0), 9.9)[0] == "no_certificate"
+    guard.wait(11.0, "cmd@11", now=2.0)
+    assert guard.expire(2.06) == "cmd@11" and guard.expire(2.1) is None  # the wait ended: decide it (refused)
+    guard.wait(12.0, "cmd@12", now=3.0)
+    assert guard.expire(3.0, superseded=True) == "cmd@12"
+
+
+def test_rejections_raise_one_fault_per_burst_and_clear_after_a_quiet_second():
+    guard = CommandGuard(0.3, SCALE, clear_s=1.0)
+    assert guard.reject("cbf", 0.0) == (REJECT_FAULT, FAULT_ERROR)
+    assert guard.reject("wrong_sender", 0.5) is None  # the same fault, still raised
+    assert guard.reject("no_certificate", 0.6) == (MISSING_FAULT, FAULT_WARN)
+    assert guard.clear(1.4) == [] and guard.clear(1.55) == [(REJECT_FAULT, FAULT_ERROR)]
+    assert guard.clear(1.7) == [(MISSING_FAULT, FAULT_WARN)]
+    assert dict(guard.rejected) == {"cbf": 1, "wrong_sender": 1, "no_certificate": 1}
+    assert guard.reject("cbf", 2.0) == (REJECT_FAULT, FAULT_ERROR)  # a new burst
 
 
 # ---- the running sim graph ----
@@ -150,7 +190,8 @@ def test_an_intruders_cmd_vel_never_reaches_the_wheels(tmp_path):
 
 @pytest.mark.timeout(240)
 def test_a_killed_motor_bridge_stops_the_simulated_wheels_within_the_firmware_heartbeat(tmp_path):
-    """The OpenCR rule in the plant: zero once no wheel_cmd (the heartbeat) came for 0.5 s, i.e. by 0.5 s + one step."""
+    """The OpenCR rule in the plant: zero once no cable frame (the heartbeat) came for 0.5 s, i.e. by 0.5 s + one
+    step. The launcher's failsafe zeroes the wheels first (tests/test_fault_stops.py); the rule still fires."""
     with SimRun(tmp_path) as run:
         run.wait_sim_time(0.5)
         deadline = time.monotonic() + 60

@@ -14,7 +14,7 @@ from typing import Optional
 
 import typer
 
-from locus_runtime.commands.runtime import EndpointOpt, RobotOpt, _bus
+from locus_runtime.commands.options import EndpointOpt, RobotOpt, robot_bus
 
 app = typer.Typer()
 
@@ -71,7 +71,7 @@ def estop(action: Optional[str] = typer.Argument(None, help="`clear` to clear th
     """Raise the latched e-stop of a running robot, or `clear` it (refused while a severe fault is active)."""
     if action not in (None, "clear"):
         raise typer.BadParameter(f"unknown action {action!r} (use `locus estop` or `locus estop clear`)")
-    with _bus(robot, endpoint) as bus:
+    with robot_bus(robot, endpoint) as bus:
         state = send_request(bus, engage=action is None, reason=reason)
     if state is None:
         typer.secho("no answer from the fault monitor (is the graph running?)", fg="red", err=True)

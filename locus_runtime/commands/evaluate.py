@@ -85,9 +85,9 @@ def evaluate(
 
     from locus_runtime import plots
     from locus_runtime.config import ConfigError
+    from locus_runtime.controllers import make_policy
     from locus_runtime.evaluation import run_episodes, sample_observations, time_decisions
     from locus_runtime.lidar import native_lidar
-    from locus_runtime.policy import make_policy
     from locus_runtime.profiles import load_profile
     from locus_runtime.world import ThrownObstacle, Worlds, load_scenario, paper_scenarios
 

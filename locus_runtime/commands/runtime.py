@@ -14,6 +14,7 @@ from typing import Optional
 import typer
 
 from locus_runtime.commands.bench import bench_app
+from locus_runtime.commands.options import EndpointOpt, RobotOpt, robot_bus
 
 app = typer.Typer()
 topic_app = typer.Typer(help="Inspect the topics of a running robot.", no_args_is_help=True)
@@ -22,19 +23,8 @@ app.add_typer(topic_app, name="topic")
 DEFAULT_GRAPH = "sim"  # a name: found on the config path (the shipped configs/sim.yaml)
 
 
-def _bus(robot: Optional[str], endpoint: Optional[str]):
-    from locus_runtime.bus import Bus  # noqa: PLC0415
-    from locus_runtime.sim_session import find_endpoint  # noqa: PLC0415
-
-    if endpoint is None:
-        robot, endpoint = find_endpoint(robot)
-    return Bus(robot or "sim", endpoint)
-
-
-RobotOpt = typer.Option(None, "--robot", help="robot namespace (default: the most recently launched graph)")
 SecureOpt = typer.Option(None, "--secure", help="a `locus certs init` folder: mutual TLS, one identity per "
                          "process, access control at the router (docs/security.md)")
-EndpointOpt = typer.Option(None, "--endpoint", help="router endpoint tcp/host:port (default: from the running graph)")
 ViewOpt = typer.Option(False, "--view", help="also serve the robot to Foxglove (`locus view`, its own process) "
                        "on ws://127.0.0.1:VIEW_PORT")
 ViewPortOpt = typer.Option(8765, "--view-port", help="the viewer's WebSocket port (with --view)")
@@ -146,7 +136,7 @@ def topic_list(duration: float = typer.Option(2.0, help="seconds to listen"), ro
             entry = seen.setdefault(raw.key, [raw.typename, 0])
             entry[1] += 1
 
-    with _bus(robot, endpoint) as bus:
+    with robot_bus(robot, endpoint) as bus:
         bus.subscribe_key(f"locus/{bus.robot}/**", on)
         time.sleep(duration)
     for key in sorted(seen):
@@ -176,7 +166,7 @@ def topic_echo(topic: str = typer.Argument(..., help="topic (scan, odom, mode, â
         if count and n[0] >= count:
             done.set()
 
-    with _bus(robot, endpoint) as bus:
+    with robot_bus(robot, endpoint) as bus:
         bus.subscribe_key(topic if "/" in topic else bus.key(topic), on)
         try:
             while not done.wait(0.1):
@@ -197,7 +187,7 @@ def topic_hz(topic: str = typer.Argument(...), window: float = typer.Option(1.0,
         with lock:
             stamps.append(raw.recv_ns)
 
-    with _bus(robot, endpoint) as bus:
+    with robot_bus(robot, endpoint) as bus:
         bus.subscribe_key(topic if "/" in topic else bus.key(topic), on)
         k = 0
         try:
@@ -273,7 +263,7 @@ def nodes(robot: Optional[str] = RobotOpt, endpoint: Optional[str] = EndpointOpt
     from locus_runtime import diagnostics  # noqa: PLC0415
     from locus_runtime.commands.estop import describe, read_state  # noqa: PLC0415
 
-    with _bus(robot, endpoint) as bus:
+    with robot_bus(robot, endpoint) as bus:
         watch = DiagnosticsWatch(bus)
         alive = bus.alive_nodes()
         state = read_state(bus, timeout_s=1.0)
@@ -303,7 +293,7 @@ def goal(x: float, y: float, yaw: float = typer.Option(0.0, help="goal heading (
     """Send a new goal (odom frame) to a running robot."""
     from locus_runtime import messages as m  # noqa: PLC0415
 
-    with _bus(robot, endpoint) as bus:
+    with robot_bus(robot, endpoint) as bus:
         pub = bus.publisher("goal", block=True)
         if not pub.wait_matched(3.0):
             typer.secho("no subscriber for the goal (is odometry running?)", fg="red", err=True)

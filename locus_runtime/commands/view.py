@@ -17,7 +17,7 @@ from typing import Optional
 import typer
 
 app = typer.Typer()
-DEFAULT_HOST, DEFAULT_PORT = "127.0.0.1", 8765  # Foxglove's own default (viewer.py imports these)
+DEFAULT_HOST, DEFAULT_PORT = "127.0.0.1", 8765  # Foxglove's own default
 
 
 def _goal_tolerance(graph) -> float:
