@@ -31,6 +31,7 @@ MAX_SPEED = 100.0  # m/s and rad/s in commands and twists: far above any robot, 
 MAX_RANGE_M = 1e3  # a LaserScan's range_max
 MAX_BEAMS = 100_000
 MAX_CANDIDATES = 100_000
+MAX_CERT_VALUE = 1e9  # |h|, |V|: V reaches ~1e5-1e6 for a far goal; 1e9+ is garbage that overflows V's square
 MAX_TICKS = 2 ** 53  # |encoder ticks|: beyond this a float64 pose update is meaningless
 MAX_STRING = 4096
 MAX_STATUSES = 1000  # a DiagnosticArray: LOCUS sends one status per node, an aggregator a few hundred
@@ -153,6 +154,7 @@ def _certificates(msg, limits: Limits, now: float | None) -> None:
     if msg.goal_range < 0 or msg.scan_age_s < 0:
         raise Invalid("out_of_range", "negative goal_range or scan_age_s")
     _bounded("candidate inputs", MAX_SPEED, *arrays["candidate_v"], *arrays["candidate_omega"])
+    _bounded("certificate values", MAX_CERT_VALUE, msg.h, msg.v, *arrays["h_next"], *arrays["v_next"])
 
 
 def _wheel_command(msg, limits: Limits, now: float | None) -> None:

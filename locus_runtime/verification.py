@@ -44,8 +44,10 @@ class VerificationSamples:
     h: np.ndarray  # (N,)
 
 
-def sample_states(worlds: Worlds, profile: RobotProfile, per_env: int, rng: np.random.Generator):
-    """per_env poses in each world, uniform over the room, true clearance > collision_margin."""
+def sample_states(worlds: Worlds, profile: RobotProfile, per_env: int, rng: np.random.Generator,
+                  min_clearance: float | None = None):
+    """per_env poses in each world, uniform over the room, true clearance > min_clearance (default d_c)."""
+    floor = profile.collision_margin if min_clearance is None else min_clearance
     half = profile.world.room_half
     n_env = len(worlds)
     poses = np.zeros((n_env, per_env, 3))
@@ -55,7 +57,7 @@ def sample_states(worlds: Worlds, profile: RobotProfile, per_env: int, rng: np.r
         cand = rng.uniform(-half, half, (n_env, 2 * per_env, 2))
         clear = worlds.clearance(cand)
         for e in np.flatnonzero(have < per_env):
-            ok = np.flatnonzero(clear[e] > profile.collision_margin)[:per_env - have[e]]
+            ok = np.flatnonzero(clear[e] > floor)[:per_env - have[e]]
             poses[e, have[e]:have[e] + len(ok), :2] = cand[e, ok]
             clearance[e, have[e]:have[e] + len(ok)] = clear[e, ok]
             have[e] += len(ok)
@@ -104,6 +106,59 @@ def verify(model, profile: RobotProfile, samples: int = 100_000, seed: int = 0, 
     out = report(result, profile, seed, n_env, per_env, time.perf_counter() - start)
     out["exact_lookahead_fraction"] = float(exact.mean())
     return out, result
+
+
+def calibration(model, profile: RobotProfile, samples: int = 20_000, seed: int = 0, per_env: int = 100,
+                suite: str | None = None) -> dict:
+    """How often h misjudges a scan, against the true clearance, beside its distance prior d_c − min‖o‖.
+
+    false_unsafe: h > 0 although the true clearance is at least 2·d_c (the robot would stop or explore
+    for nothing); false_safe: h ≤ 0 although the clearance is below d_c (the dangerous error). Poses
+    are uniform over the free space (clearance > 0, so states inside the margin are included) of fresh
+    random environments of the profile's generator, or of a named suite (`suites.py`: the free space
+    reachable from each scenario's start, i.e. inside its building), headings uniform."""
+    rng = np.random.default_rng(seed + 1)  # not verify()'s states
+    per_env = max(1, min(per_env, samples))
+    n_env = -(-samples // per_env)
+    if suite is None:
+        worlds = Worlds(paper_scenarios(n_env, seed + 1, profile.world))
+        env, poses, clearance = sample_states(worlds, profile, per_env, rng, min_clearance=0.0)
+    else:
+        from locus_runtime.suites import reachable, suite_scenarios  # noqa: PLC0415
+
+        scenarios = suite_scenarios(suite, n_env, seed + 1, profile)
+        worlds = Worlds(scenarios)
+        xy = []
+        for e, sc in enumerate(scenarios):
+            cells = reachable(worlds.subset(np.array([e])), sc.start[:2], 1e-3, span=6.0)
+            xy.append(cells[rng.integers(0, len(cells), per_env)] + rng.uniform(-0.04, 0.04, (per_env, 2)))
+        xy = np.stack(xy)
+        clearance = worlds.clearance(xy).reshape(-1)
+        poses = np.concatenate([xy.reshape(-1, 2), rng.uniform(-np.pi, np.pi, (n_env * per_env, 1))], 1)
+        env = np.repeat(np.arange(n_env), per_env)
+        keep = clearance > 0
+        env, poses, clearance = env[keep], poses[keep], clearance[keep]
+    env, poses, clearance = env[:samples], poses[:samples], clearance[:samples]
+    h, prior = np.empty(len(poses)), np.empty(len(poses))
+    for i in range(0, len(poses), BATCH):
+        sl = slice(i, i + BATCH)
+        points = scan_points(worlds, poses[sl], profile.lidar, env=env[sl])
+        with torch.inference_mode():
+            h[sl] = model.h(torch.as_tensor(points, dtype=torch.float32)).numpy()
+        prior[sl] = profile.collision_margin - np.linalg.norm(points, axis=-1).min(-1)
+    d_c = profile.collision_margin
+    far, near = clearance >= 2 * d_c, clearance < d_c
+
+    def rates(values: np.ndarray) -> dict:
+        return {"false_unsafe": float((values[far] > 0).mean()) if far.any() else None,
+                "false_safe": float((values[near] <= 0).mean()) if near.any() else None}
+
+    return {"worlds": suite or "random (the profile's generator)", "samples": int(len(poses)),
+            "environments": int(n_env), "seed": int(seed + 1),
+            "states_far": int(far.sum()), "states_near": int(near.sum()),
+            "definition": f"false_unsafe: h > 0 where clearance >= 2 d_c = {2 * d_c:g} m; false_safe: h <= 0 where "
+                          f"clearance < d_c = {d_c:g} m; poses uniform over free space (clearance > 0)",
+            "learned": rates(h), "prior": rates(prior)}
 
 
 def _state_candidate_values(model, poses, goal_world, motions, goal) -> CandidateValues:

@@ -29,7 +29,7 @@ from foxglove.channels import SceneUpdateChannel
 from foxglove.websocket import (Capability, PlaybackCommand, PlaybackControlRequest, PlaybackState, PlaybackStatus,
                                 ServerListener)
 
-from locus_runtime import messages
+from locus_runtime import messages, validation
 from locus_runtime.bus import TOPICS, Bus, RawSample
 from locus_runtime.recorder import key_to_topic
 from locus_runtime.viewer_scene import Scenes
@@ -102,7 +102,8 @@ class BridgeStats:
     forwarded: int = 0
     dropped: int = 0  # queue full: the oldest sample gave way
     untyped: int = 0  # no type name (encoding) and not a known topic
-    scene_errors: int = 0  # a scene input that did not decode
+    scene_errors: int = 0  # a scene input that did not decode or validate (drawn from nothing)
+    errors: int = 0  # anything else that went wrong forwarding one sample (never stops the viewer)
 
 
 def _scene_prefix(topic: str) -> str:
@@ -155,7 +156,10 @@ class LiveBridge:
             self.wake.wait(0.1)
             self.wake.clear()
             while self.queue:
-                self._forward(self.queue.popleft())
+                try:
+                    self._forward(self.queue.popleft())
+                except Exception:  # noqa: BLE001 - one bad sample must not end the view
+                    self.stats.errors += 1
             now = time.monotonic()
             if now >= next_time:
                 next_time = now + TIME_EVERY_S
@@ -185,7 +189,9 @@ class LiveBridge:
             self.stats.forwarded += 1
         if name in SCENE_INPUTS:
             try:
-                updates = self.scenes.feed(name, raw.decode(typename), t_ns)
+                msg = raw.decode(typename)
+                validation.check(msg)
+                updates = self.scenes.feed(name, msg, t_ns)
             except (messages.DecodeError, ValueError, AttributeError):
                 self.stats.scene_errors += 1
                 return
@@ -314,7 +320,9 @@ class Replayer:
         if name not in SCENE_INPUTS:
             return
         try:
-            updates = self.scenes.feed(name, messages.decode(msg.data, msg.typename), msg.log_time)
+            decoded = messages.decode(msg.data, msg.typename)
+            validation.check(decoded)
+            updates = self.scenes.feed(name, decoded, msg.log_time)
         except (messages.DecodeError, ValueError, AttributeError):
             return
         for scene_topic, update in updates:

@@ -324,3 +324,16 @@ def test_cable_frames_are_decoded_or_refused(data):
         return
     assert all(np.isfinite([frame.left, frame.right, frame.source_stamp]))
     assert max(abs(frame.left), abs(frame.right)) <= wheel_link.MAX_WHEEL_RAD_S
+
+
+def test_absurd_but_finite_certificate_values_are_refused():
+    """1e300 is finite, but squared in V it overflows: a certificate carrying it is garbage."""
+    from locus_runtime import validation  # noqa: PLC0415
+    from locus_runtime.profiles import load_profile  # noqa: PLC0415
+
+    msg = base_messages(load_profile("paper"))["certificates"]
+    validation.check(msg)
+    msg.h_next = np.array(msg.h_next, dtype=np.float64)
+    msg.h_next[5] = 1e300
+    with pytest.raises(validation.Invalid, match="certificate values"):
+        validation.check(msg)

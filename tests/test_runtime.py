@@ -45,6 +45,33 @@ def test_shipped_graphs_load():
         assert graph.profile == name and "motor_bridge" in graph.nodes and "lidar" in graph.nodes
 
 
+def test_a_node_ticks_at_its_rate_hz_parameter():
+    """Node.rate_hz is the graph's `rate_hz` parameter where the node's Params has one (changed
+    in the graph, it changes); nodes without one keep the rate their class sets, or none."""
+    from locus_runtime.config import load_yaml
+    from locus_runtime.node import node_class, node_params
+    from locus_runtime.profiles import load_profile
+
+    data = load_yaml("configs/sim.yaml")
+    data["nodes"]["motor_bridge"]["params"]["rate_hz"] = 25.0
+    data["nodes"]["supervisor"]["params"] = {**(data["nodes"]["supervisor"].get("params") or {}), "rate_hz": 4.0}
+    graph = graph_from_dict(data)
+    rates = {}
+    for name in graph.nodes:
+        cls = node_class(graph, name)
+        node = cls.__new__(cls)  # the rate needs the parameters and the profile, not a bus
+        node.params, node.profile = node_params(graph, name, cls), load_profile(graph.profile)
+        rates[name] = node.rate_hz
+        own = vars(cls).get("rate_hz")
+        if hasattr(node.params, "rate_hz"):
+            assert rates[name] == node.params.rate_hz > 0, name
+        elif own is None:
+            assert rates[name] == 0.0, name
+        elif isinstance(own, float):
+            assert rates[name] == own > 0, name
+    assert rates["motor_bridge"] == 25.0 and rates["supervisor"] == 4.0 and rates["fault_monitor"] > 0
+
+
 def alive(pid: int) -> bool:
     try:
         os.kill(pid, 0)

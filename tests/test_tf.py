@@ -2,6 +2,8 @@
 schema text the file carries; `rosbags`' own Humble typestore), has a REP-105 tree whose transforms
 compose to the simulator's ground truth within odometry error."""
 import math
+import subprocess
+import sys
 from collections import defaultdict
 
 import pytest
@@ -11,6 +13,7 @@ from rosbags.typesys import Stores, get_typestore
 
 from locus_runtime import tf
 from locus_runtime.node import load_graph
+from locus_runtime.plots import Timeline
 from locus_runtime.sim_session import run_sim
 
 # Odometry error, as measured on these machines: its position drifts by up to ≈ 4 % of the distance
@@ -130,3 +133,22 @@ def test_planar_composition_and_world_to_odom():
     assert tf.world_to_odom(start, start) == pytest.approx((0.0, 0.0, 0.0), abs=1e-12)  # the shipped graphs
     odom_at_origin = tf.world_to_odom(start, (0.0, 0.0, 0.0))  # odometry counting from zero: odom sits at the start
     assert odom_at_origin == pytest.approx(start)
+
+
+@pytest.mark.timeout(200)
+def test_locus_check_writes_the_time_plot_beside_its_report(recording, prior_checkpoint, tmp_path):
+    """(The same recording serves the time plot: h, V, mode, command and clearance against time.)"""
+    path, decoded = recording
+    report = tmp_path / "check.json"
+    done = subprocess.run([sys.executable, "-c", "from locus_runtime.cli import main; main()", "check", str(path),
+                           "--checkpoint", str(prior_checkpoint), "--json", str(report)],
+                          capture_output=True, text=True, timeout=180)
+    assert done.returncode == 0, done.stderr[-2000:]
+    figure = tmp_path / "check_timeline.png"
+    assert figure.stat().st_size > 10_000 and figure.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    timeline = Timeline()
+    for topic in ("certificates", "mode", "sim_status"):
+        for _, msg in decoded[f"/sim/{topic}"]:
+            timeline.add(topic, msg)
+    assert min(len(timeline.cert), len(timeline.mode), len(timeline.clearance)) > 10
+    assert all(c > 0 for _, c in timeline.clearance)  # the sim run never touched an obstacle

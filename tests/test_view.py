@@ -13,13 +13,13 @@ import pytest
 from conftest import wait_until_alive
 from locus_runtime import messages as m
 from locus_runtime import tf
-from locus_runtime.bus import TOPICS, Bus
+from locus_runtime.bus import TOPICS, Bus, RawSample
 from locus_runtime.commands.view import layout_for, start_viewer, stop_viewer
 from locus_runtime.launcher import Launcher
 from locus_runtime.mcap_io import McapSink
 from locus_runtime.node import load_graph
 from locus_runtime.profiles import load_profile
-from locus_runtime.viewer import layout_topics
+from locus_runtime.viewer import FoxgloveServer, LiveBridge, layout_topics
 from locus_runtime.viewer_client import FoxgloveClient
 from locus_runtime.viewer_scene import ARC_HORIZON_S, SAFE, UNSAFE, Scenes, arcs, h_colour
 
@@ -198,3 +198,22 @@ def test_arcs_colour_by_h_next_and_highlight_the_chosen_one():
                         v0=0.0, chosen_index=2, command_v=0.3, command_omega=-1.0, cbf_feasible=True, cbf_ok=True,
                         switched=False, at_goal=False, failsafe_reason="")
     assert scenes.chosen(other_scan) is None
+
+
+def test_the_bus_side_never_waits_for_the_viewer():
+    """The Zenoh callback only queues: with the forwarding stalled, a full queue drops its oldest samples."""
+    server = FoxgloveServer("127.0.0.1", 0)
+    try:
+        bridge = LiveBridge(server, "sim", "tcp/127.0.0.1:1", Scenes(0.3), queue_size=4)  # never started
+        samples = [RawSample(key="locus/sim/clock", typename="rosgraph_msgs/msg/Clock",
+                             payload=m.encode(m.clock(0.01 * k)), origin_ns=None, recv_ns=k) for k in range(10)]
+        t0 = time.perf_counter()
+        for raw in samples:
+            bridge._on_sample(raw)
+        assert time.perf_counter() - t0 < 0.5
+        assert bridge.stats.dropped == 6 and [r.recv_ns for r in bridge.queue] == [6, 7, 8, 9]
+        for raw in list(bridge.queue):
+            bridge._forward(raw)
+        assert bridge.stats.forwarded == 4 and bridge.sim_ns == 90_000_000  # the graph's clock, from `clock`
+    finally:
+        server.stop()

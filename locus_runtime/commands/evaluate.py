@@ -50,6 +50,9 @@ def evaluate(
     profile: str = typer.Option("paper", help="Robot profile (configs/robots/<name>.yaml)."),
     checkpoint: Optional[Path] = typer.Option(None, help="LOCUS checkpoint (default: the shipped one)."),
     scenario: Optional[list[Path]] = typer.Option(None, help="Scenario YAML(s) instead of random worlds."),
+    suite: Optional[str] = typer.Option(
+        None, help="A named scenario suite instead of random worlds: office (corridors, L/T turns, doorways, "
+                   "offices; a generator unlike the training one, locus_runtime/suites.py), --envs of them."),
     robot_radius: Optional[float] = typer.Option(None, help="Collision radius (default: the profile's)."),
     json_path: Optional[Path] = typer.Option(None, "--json", help="Write results JSON here."),
     figures: Optional[Path] = typer.Option(None, help="Write figures (PNG) and the table here."),
@@ -114,7 +117,16 @@ def evaluate(
                    "spurious_rate": spurious, "speckle_filter": speckle_filter and native_beams is not None,
                    "thrown_obstacle": dataclasses.asdict(throw) if throw else None}
     names = [c.strip() for c in controllers.split(",") if c.strip()]
-    scenarios = [load_scenario(p) for p in scenario] if scenario else paper_scenarios(envs, seed, prof.world)
+    if scenario and suite:
+        raise typer.BadParameter("give --scenario or --suite, not both", param_hint="--suite")
+    if suite:
+        from locus_runtime.suites import SUITES, suite_scenarios
+
+        if suite not in SUITES:
+            raise typer.BadParameter(f"unknown suite {suite!r} (have: {', '.join(SUITES)})", param_hint="--suite")
+        scenarios = suite_scenarios(suite, envs, seed, prof)
+    else:
+        scenarios = [load_scenario(p) for p in scenario] if scenario else paper_scenarios(envs, seed, prof.world)
     results, episodes = {}, {}
     timing_obs = sample_observations(Worlds(scenarios), prof, timing_samples)
     with Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total} steps"),
@@ -135,7 +147,8 @@ def evaluate(
             torch.set_num_threads(threads)
             results[name] = {**ep.summary(), "decision_ms_p50": float(np.percentile(dt, 50)),
                              "decision_ms_p99": float(np.percentile(dt, 99)), "wall_s": wall,
-                             "scan_hz": lidar_hz, "stale_compensation": compensation, "sensor": sensor_info}
+                             "scan_hz": lidar_hz, "stale_compensation": compensation, "sensor": sensor_info,
+                             "worlds": suite or ("scenario files" if scenario else "random (training generator)")}
             episodes[name] = ep
     table = markdown_table(results)
     print(table)

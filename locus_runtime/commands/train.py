@@ -95,14 +95,19 @@ def verify(
     seed: int = typer.Option(0, help="seed of the verification environments and states"),
     profile: str = typer.Option(None, help="robot profile (default: the one the checkpoint was trained for)"),
     threads: int = typer.Option(1, min=1, help="torch CPU threads"),
+    calibration_samples: int = typer.Option(20_000, min=0, help="states for the false-unsafe / false-safe rates "
+                                            "of h against the true clearance (0: skip)"),
+    suites: list[str] = typer.Option(["office"], "--suite", help="also calibrate on these scenario suites "
+                                     "(locus_runtime/suites.py: office)"),
 ) -> None:
-    """Check the CBF constraint is feasible at sampled states of fresh random environments (paper §V-B)."""
+    """Check the CBF constraint is feasible at sampled states of fresh random environments (paper §V-B),
+    and how often h misjudges a scan (false-unsafe / false-safe rates, beside its distance prior)."""
     import torch  # noqa: PLC0415
     from rich.progress import Progress  # noqa: PLC0415
 
-    from locus_runtime.certificates import load_checkpoint  # noqa: PLC0415
+    from locus_runtime.certificates import StateCertificates, load_checkpoint  # noqa: PLC0415
     from locus_runtime.profiles import load_profile  # noqa: PLC0415
-    from locus_runtime.verification import plot, verify as run_verification  # noqa: PLC0415
+    from locus_runtime.verification import calibration, plot, verify as run_verification  # noqa: PLC0415
 
     torch.set_num_threads(threads)
     _, meta = load_checkpoint(checkpoint)
@@ -113,6 +118,10 @@ def verify(
         result, raw = run_verification(model, robot, samples, seed,
                                        progress=lambda done, total: bar.update(task, completed=done))
     result = {"checkpoint": str(checkpoint), **result}
+    if calibration_samples and not isinstance(model, StateCertificates):
+        result["calibration"] = {"random": calibration(model, robot, calibration_samples, seed),
+                                 **{suite: calibration(model, robot, calibration_samples, seed, suite=suite)
+                                    for suite in suites}}
     if json_path is not None:
         json_path.parent.mkdir(parents=True, exist_ok=True)
         json_path.write_text(json.dumps(result, indent=1))
@@ -122,3 +131,9 @@ def verify(
     typer.echo(f"CBF constraint feasible at {result['feasible_fraction']:.4%} of {result['samples']} states "
                f"({result['infeasible']} infeasible), worst violation {result['worst_violation']:.4g}, "
                f"{result['wall_s']:.1f} s")
+    for worlds, cal in result.get("calibration", {}).items():
+        for name in ("learned", "prior"):
+            rate = {k: "n/a" if v is None else f"{v:.2%}" for k, v in cal[name].items()}
+            typer.echo(f"  {worlds} worlds, h {name:7s}: false-unsafe {rate['false_unsafe']} of {cal['states_far']} "
+                       f"states with clearance >= 2 d_c; false-safe {rate['false_safe']} of {cal['states_near']} "
+                       "with clearance < d_c")
