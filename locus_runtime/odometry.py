@@ -139,3 +139,40 @@ class WheelOdometry:
             self._integrate(a, b)
         self.last = run[-1]
         self.resyncs += 1
+
+
+WAIT = object()  # YawTrack.at: no IMU sample at or after that instant yet
+
+
+class YawTrack:
+    """The IMU's yaw at a wheel reading's instant, interpolated between the IMU samples around it.
+
+    Wheel state and IMU are separate topics, so they arrive in either order. Pairing a wheel reading
+    with whatever yaw came last gives a heading one or more samples stale, and under load the lag
+    grows until one yaw-rate ω spans several steps' worth of turning (a 226 rad/s ω was seen at
+    `--speed 2`). Looked up by stamp instead, the yaw is the one of the reading's own instant: equal
+    stamps match exactly (the OpenCR bridge and the simulator stamp both from one read), others are
+    interpolated; a reading newer than every IMU sample waits for the next one (`WAIT`)."""
+
+    def __init__(self, keep: int = 64):
+        self.samples: list[tuple[float, float]] = []  # (t, yaw), increasing t
+        self.keep = keep
+
+    def add(self, t: float, yaw: float) -> None:
+        if self.samples and t <= self.samples[-1][0]:
+            return  # out of order or repeated: the earlier sample stands
+        self.samples.append((t, yaw))
+        del self.samples[:-self.keep]
+
+    def at(self, t: float, tol: float = 1e-6):
+        """Yaw at t; None if t is older than every kept sample (no IMU for it: use the wheels); WAIT if newer."""
+        if not self.samples or t < self.samples[0][0] - tol:
+            return None
+        if t > self.samples[-1][0] + tol:
+            return WAIT
+        for (t0, y0), (t1, y1) in zip(self.samples, self.samples[1:]):
+            if t0 - tol <= t <= t1 + tol:
+                if abs(t - t0) <= tol or abs(t - t1) <= tol:
+                    return y0 if abs(t - t0) <= tol else y1
+                return wrap(y0 + wrap(y1 - y0) * (t - t0) / (t1 - t0))
+        return self.samples[-1][1]  # within tol of the only / newest sample

@@ -3,7 +3,8 @@
 The odom frame starts at `initial_pose` (in simulation the scenario's start, so odom = world); goals
 arrive on `goal` (PoseStamped in the odom frame) or come from the graph's scenario / `goal` param.
 With `publish_tf`, every pose is also the tf odom → base_footprint (REP-105, locus_runtime/tf.py).
-Absurd wheel readings (a tick jump beyond the profile's wheels, a repeated, backwards or far-ahead
+Each wheel reading takes the IMU yaw of its own instant (`odometry.YawTrack`: the two topics arrive in
+either order, so a reading newer than every IMU sample waits for the next one). Absurd wheel readings (a tick jump beyond the profile's wheels, a repeated, backwards or far-ahead
 stamp) are refused by `WheelOdometry` and counted under their reason on `wheel_state`.
 """
 from __future__ import annotations
@@ -17,7 +18,8 @@ from locus_runtime import messages as m
 from locus_runtime import tf
 from locus_runtime.dynamics import goal_in_body
 from locus_runtime.node import Node
-from locus_runtime.odometry import WheelOdometry
+from locus_runtime.odometry import WAIT, WheelOdometry, YawTrack
+from locus_runtime.validation import Invalid
 from locus_runtime.world import load_scenario
 
 
@@ -39,7 +41,8 @@ class Odometry(Node):
         goal = self.params.goal or (scenario.goal if scenario else None)
         self.goal = None if goal is None else np.asarray(goal, dtype=np.float64)
         self.odom = WheelOdometry.for_profile(self.profile, self.params.ticks_per_rev, tuple(pose))
-        self.imu_yaw: float | None = None
+        self.yaw = YawTrack()  # the IMU's yaw by stamp: each wheel reading gets its own instant's
+        self.waiting = None  # (msg, raw): a wheel reading newer than every IMU sample so far
         self.pub_odom = self.publisher("odom")
         self.pub_goal = self.publisher("goal_relative")
         self.pub_tf = self.publisher("tf") if self.params.publish_tf else None
@@ -49,7 +52,13 @@ class Odometry(Node):
             self.subscribe("imu", self.on_imu)
 
     def on_imu(self, msg, raw) -> None:
-        self.imu_yaw = m.yaw_of(msg.orientation)
+        self.yaw.add(m.stamp_seconds(msg.header.stamp), m.yaw_of(msg.orientation))
+        if self.waiting is not None and self.yaw.at(m.stamp_seconds(self.waiting[0].header.stamp)) is not WAIT:
+            waiting, self.waiting = self.waiting, None
+            try:
+                self.integrate(*waiting)
+            except Invalid as exc:  # the wheel reading's fault, not this IMU sample's
+                self.malformed("wheel_state", getattr(exc, "reason", "rejected"), exc)
 
     def on_goal(self, msg, raw) -> None:
         x, y, _ = m.pose_xyyaw(msg.pose)
@@ -57,10 +66,19 @@ class Odometry(Node):
         self.log("goal", x=x, y=y)
 
     def on_wheels(self, msg, raw) -> None:
+        if self.params.use_imu and self.yaw.at(m.stamp_seconds(msg.header.stamp)) is WAIT:
+            older, self.waiting = self.waiting, (msg, raw)
+            if older is not None:  # its IMU sample never came: integrate it on the wheels alone
+                self.integrate(*older, imu=False)
+            return
+        self.integrate(msg, raw)
+
+    def integrate(self, msg, raw, imu: bool = True) -> None:
         t = m.stamp_seconds(msg.header.stamp)
+        yaw = self.yaw.at(t) if self.params.use_imu and imu else None
         resyncs = self.odom.resyncs
         pose = self.odom.update(t, int(msg.left_ticks), int(msg.right_ticks),  # absurd: raises, counted, dropped
-                                self.imu_yaw if self.params.use_imu else None)
+                                None if yaw is WAIT else yaw)
         if self.odom.resyncs != resyncs:
             self.log("odometry_resync", level="warn", t=t, reason="a consistent run of refused wheel readings "
                      "(a stall, a restarted board or clock) is the new reference")

@@ -7,6 +7,7 @@ readings are counted per reason on `wheel_state` and publish no odom.
 """
 from __future__ import annotations
 
+import math
 import time
 
 import numpy as np
@@ -180,3 +181,22 @@ def test_the_node_counts_each_refusal_under_its_reason_and_publishes_no_odom_for
     finally:
         node.stop_event.set()
         node.bus.close()
+
+
+def test_the_imu_yaw_is_taken_at_the_wheel_readings_own_instant():
+    from locus_runtime.odometry import WAIT, YawTrack  # noqa: PLC0415
+
+    track = YawTrack(keep=4)
+    assert track.at(1.0) is None  # no IMU at all: the wheels alone
+    track.add(1.0, 0.1)
+    track.add(1.1, 0.3)
+    assert track.at(1.0) == 0.1 and track.at(1.1) == 0.3
+    assert track.at(1.05) == pytest.approx(0.2)
+    assert track.at(1.2) is WAIT  # its IMU sample is still on its way
+    track.add(1.2, math.pi - 0.05)
+    track.add(1.3, -math.pi + 0.05)  # across ±π: interpolated the short way round
+    assert abs(abs(track.at(1.25)) - math.pi) < 1e-9
+    track.add(1.25, 0.0)  # out of order: ignored
+    assert abs(abs(track.at(1.25)) - math.pi) < 1e-9
+    track.add(1.4, 0.0)
+    assert track.at(1.05) is None  # older than every kept sample (keep=4)
