@@ -32,4 +32,5 @@ nodes:
   fault_monitor:
     params:
       # scan: 0.7 s = one revolution lost to a bad packet (0.4 s gap at 5 Hz) plus 0.3 s of jitter
-      topics: {scan: 0.7, certificates: 0.5, cmd_vel: 0.5, odom: 0.2, wheel_state: 0.2}
+      # odom, wheel_state: 0.35 s = seven 20 Hz readings (a USB read retried after timeouts stalls ~0.15 s)
+      topics: {scan: 0.7, certificates: 0.5, cmd_vel: 0.5, odom: 0.35, wheel_state: 0.35}

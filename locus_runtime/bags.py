@@ -185,17 +185,21 @@ def mount_from_tf(transforms: Iterable, base_frame: str, lidar_frame: str) -> Li
 class ScanAdapter:
     """LaserScan (any beams) → the controller's points (n_rays, 2) in base_link."""
 
-    def __init__(self, lidar: LidarConfig, mount: LidarMount | None = None):
+    def __init__(self, lidar: LidarConfig, mount: LidarMount | None = None, speckle_filter: bool = True):
+        """`speckle_filter`: as the certificate evaluator's param of that name (default on): a scan with more
+        beams than the controller has rays is despeckled before min-pooling (`lidar.despeckle`)."""
         self.mount = mount or LidarMount(*lidar.mount, source="profile")
+        self.speckle_filter = speckle_filter
         self.lidar = dataclasses.replace(lidar, mount=(self.mount.x, self.mount.y, self.mount.yaw))
 
     def ranges(self, scan) -> np.ndarray:
         """Ranges on the controller's bearings in the lidar frame; inf where nothing valid was seen."""
         if not self.mount.flipped:
-            return messages.scan_ranges(scan, self.lidar)  # exactly what the live evaluator does
+            return messages.scan_ranges(scan, self.lidar, self.speckle_filter)  # exactly what the live evaluator does
         # upside down: beam angle a points at −a in an upright frame
         return resample_scan(scan.ranges, -float(scan.angle_min), -float(scan.angle_increment),
-                             float(scan.range_min), float(scan.range_max), self.lidar)
+                             float(scan.range_min), float(scan.range_max), self.lidar,
+                             speckle_filter=self.speckle_filter)
 
     def points(self, scan) -> np.ndarray:
         return ranges_to_points(self.ranges(scan), self.lidar)

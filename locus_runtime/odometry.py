@@ -19,8 +19,11 @@ continues from the last good one and no tick is lost. Reasons:
   XL430s saturate near their no-load speed anyway. The factor 3 leaves room for what makes a real
   reading look fast without being wrong: the stamp is the host's read time, not the encoder's, so
   USB/serial latency jitter can shrink the measured interval to a third of the true one at 20 Hz,
-  and a pushed or coasting robot can briefly exceed its commanded speed. A reset board (ticks back
-  to 0) or a corrupted count is far beyond it.
+  and a pushed or coasting robot can briefly exceed its commanded speed. The interval is also
+  widened by `STAMP_JITTER_S`: a read delayed by a stall and the next one right after it are stamped
+  ms apart although their ticks are ~50 ms apart (seen under load: 257 ticks "in 1.85 ms", which then
+  starved the fault monitor's odom limit and latched the e-stop). A reset board (ticks back to 0,
+  tens of thousands) or a corrupted count is still far beyond it.
 A legitimate discontinuity (a driver reconnecting after a stall, a restarted clock or board) would
 otherwise be refused forever, so `resync_after` consecutive refused readings that are consistent
 among themselves become the new reference: the pose is kept, the gap integrated if its ticks are
@@ -39,6 +42,7 @@ from locus_runtime.validation import Invalid
 
 TICK_SPEED_FACTOR = 3.0  # refuse readings implying a wheel this many times faster than the profile drives it
 TICK_SLACK = 2  # ticks: each reading's quantisation, so a tiny interval with one tick of jitter passes
+STAMP_JITTER_S = 0.1  # a reading's stamp (the host's read time) may be this late: the bound allows dt + it
 MAX_GAP_S = 0.5  # wheel_state comes at >= 20 Hz (OpenCR) or every plant step (sim)
 RESYNC_AFTER = 5  # consistent refused readings that become the new reference (0.25 s at 20 Hz)
 
@@ -93,7 +97,7 @@ class WheelOdometry:
         if dt > self.max_gap_s and not gap_ok:
             return Invalid("stamp_jump", f"stamp {dt:.3g} s after the previous reading's (limit {self.max_gap_s:g} s)")
         ticks = max(abs(tick_delta(a.left, b.left)), abs(tick_delta(a.right, b.right)))
-        allowed = self.wheel_speed_limit * dt / self.rad_per_tick + TICK_SLACK
+        allowed = self.wheel_speed_limit * (dt + STAMP_JITTER_S) / self.rad_per_tick + TICK_SLACK
         if ticks > allowed:
             return Invalid("tick_jump", f"{ticks} ticks in {dt:.3g} s: {ticks * self.rad_per_tick / dt:.3g} rad/s "
                                         f"> {self.wheel_speed_limit:.3g} rad/s")

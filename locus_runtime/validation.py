@@ -122,8 +122,11 @@ def _laser_scan(msg) -> None:
         raise Invalid("bad_size", f"{msg.intensities.size} intensities for {n} ranges")
     _finite("angles", msg.angle_min, msg.angle_max, msg.angle_increment)
     _finite("scan timing", msg.time_increment, msg.scan_time)
-    if abs(msg.angle_min) > 2 * math.pi or abs(msg.angle_max) > 2 * math.pi:
-        raise Invalid("out_of_range", f"angles [{msg.angle_min:.3g}, {msg.angle_max:.3g}] beyond ±2π")
+    # one turn starting anywhere within a turn: an LD08 revolution starts a few mrad past 0 and so ends
+    # a little past 2π; anything beyond ±4π is garbage
+    if abs(msg.angle_min) > 2 * math.pi or abs(msg.angle_max) > 4 * math.pi:
+        raise Invalid("out_of_range", f"angles [{msg.angle_min:.3g}, {msg.angle_max:.3g}]: angle_min beyond ±2π "
+                      "or angle_max beyond ±4π")
     if n > 1:
         if msg.angle_increment == 0 or abs(msg.angle_increment) * (n - 1) > 2 * math.pi + 1e-3:
             raise Invalid("out_of_range", f"angle_increment {msg.angle_increment:.3g} for {n} beams")

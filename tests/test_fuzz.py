@@ -337,3 +337,21 @@ def test_absurd_but_finite_certificate_values_are_refused():
     msg.h_next[5] = 1e300
     with pytest.raises(validation.Invalid, match="certificate values"):
         validation.check(msg)
+
+
+def test_a_full_turn_starting_past_zero_is_a_valid_scan():
+    """An LD08 revolution starts a few mrad past 0, so angle_max ends a little past 2π (seen in rehearsal:
+    ~5 % of LDS-02 scans were refused as out of range before)."""
+    from locus_runtime import validation  # noqa: PLC0415
+    from locus_runtime.profiles import load_profile  # noqa: PLC0415
+
+    scan = base_messages(load_profile("turtlebot3_waffle_pi"))["scan"]
+    n = 385
+    scan.ranges = np.full(n, 1.5, dtype=np.float32)
+    scan.angle_min, scan.angle_increment = 0.00541, 2 * np.pi / (n - 1)
+    scan.angle_max = scan.angle_min + scan.angle_increment * (n - 1)
+    assert scan.angle_max > 2 * np.pi
+    validation.check(scan)
+    scan.angle_max = scan.angle_min = 1e6
+    with pytest.raises(validation.Invalid, match="out_of_range"):
+        validation.check(scan)

@@ -17,8 +17,8 @@ from locus_runtime import messages as m
 from locus_runtime import opencr as oc
 from locus_runtime.bus import TOPICS, RawSample
 from locus_runtime.node import load_graph, node_class
-from locus_runtime.odometry import (MAX_GAP_S, RESYNC_AFTER, TICK_SLACK, TICK_SPEED_FACTOR, WheelOdometry,
-                                    max_wheel_speed)
+from locus_runtime.odometry import (MAX_GAP_S, RESYNC_AFTER, STAMP_JITTER_S, TICK_SLACK, TICK_SPEED_FACTOR,
+                                    WheelOdometry, max_wheel_speed)
 from locus_runtime.profiles import load_profile
 from locus_runtime.validation import Invalid
 
@@ -54,7 +54,7 @@ def test_the_bound_is_three_times_the_fastest_wheel_the_profile_commands():
     fastest = (BURGER.v_max + BURGER.omega_max * BURGER.wheel_separation / 2) / BURGER.wheel_radius
     assert max_wheel_speed(BURGER) == pytest.approx(fastest)
     assert odometry().wheel_speed_limit == pytest.approx(TICK_SPEED_FACTOR * fastest)
-    per_interval = TICK_SPEED_FACTOR * fastest * DT / (2 * np.pi / 4096)  # ≈ 125 ticks in 50 ms
+    per_interval = TICK_SPEED_FACTOR * fastest * (DT + STAMP_JITTER_S) / (2 * np.pi / 4096)  # ≈ 375 ticks
     below, above = int(per_interval * 0.97), int(per_interval) + TICK_SLACK + 1
     assert run([(0.0, 0, 0), (DT, below, 0)])[1] == [None, None]
     assert run([(0.0, 0, 0), (DT, 0, above)])[1] == [None, "tick_jump"]
@@ -200,3 +200,13 @@ def test_the_imu_yaw_is_taken_at_the_wheel_readings_own_instant():
     assert abs(abs(track.at(1.25)) - math.pi) < 1e-9
     track.add(1.4, 0.0)
     assert track.at(1.05) is None  # older than every kept sample (keep=4)
+
+
+def test_a_read_stamped_late_after_a_stall_is_not_a_tick_jump():
+    """Under load a read is delayed and the next follows at once: 257 ticks "in 1.85 ms" (seen on the
+    Waffle Pi rehearsal, where the refusal starved the odom limit and latched the e-stop)."""
+    waffle = WheelOdometry.for_profile(load_profile("turtlebot3_waffle_pi"))
+    waffle.update(0.0, 0, 0)
+    waffle.update(0.100, 257, 257)  # the stalled read
+    waffle.update(0.10185, 514, 514)  # the next, right after it
+    assert waffle.last.t == 0.10185

@@ -26,12 +26,12 @@ def _fmt(value, pct: bool = False, unit: str = "") -> str:
     return f"{100 * value:.1f}%" if pct else f"{value:.2f}{unit}"
 
 
-def markdown_table(results: dict) -> str:
-    """Our measured numbers beside the paper's (paper values in parentheses)."""
+def markdown_table(results: dict, with_paper: bool = True) -> str:
+    """Our measured numbers, beside the paper's (in parentheses) when `with_paper` (its own benchmark)."""
     lines = ["| controller | safety | goal reached | time to goal | decision p50 / p99 | wall |",
              "|---|---|---|---|---|---|"]
     for name, r in results.items():
-        p = PAPER.get(name, {})
+        p = PAPER.get(name, {}) if with_paper else {}
         paper = lambda key, **kw: f" ({_fmt(p.get(key), **kw)})" if p else ""  # noqa: E731
         lines.append(
             f"| {name} | {_fmt(r['safety_rate'], pct=True)}{paper('safety_rate', pct=True)} "
@@ -39,7 +39,8 @@ def markdown_table(results: dict) -> str:
             f"| {_fmt(r['mean_time_to_goal_s'], unit=' s')}{paper('mean_time_to_goal_s', unit=' s')} "
             f"| {r['decision_ms_p50']:.3f} / {r['decision_ms_p99']:.3f} ms{paper('decision_ms', unit=' ms')} "
             f"| {r['wall_s']:.1f} s |")
-    return "\n".join(lines) + "\n\nPaper values in parentheses (500 environments, 10 s limit).\n"
+    note = "\n\nPaper values in parentheses (500 environments, 10 s limit).\n" if with_paper else "\n"
+    return "\n".join(lines) + note
 
 
 @app.command("eval")
@@ -150,7 +151,7 @@ def evaluate(
                              "scan_hz": lidar_hz, "stale_compensation": compensation, "sensor": sensor_info,
                              "worlds": suite or ("scenario files" if scenario else "random (training generator)")}
             episodes[name] = ep
-    table = markdown_table(results)
+    table = markdown_table(results, with_paper=prof.name == "paper" and not suite and not scenario)
     print(table)
     if lidar_hz * prof.control_dt < 1 - 1e-9:
         how = "re-expressed at the current pose" if compensation else "re-used as seen (--no-compensation)"
