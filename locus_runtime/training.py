@@ -326,7 +326,7 @@ def train(profile: RobotProfile, cfg: TrainConfig = TrainConfig(),
 
     `init` starts from given weights (fine-tuning) instead of a fresh initialisation.
     """
-    start = time.perf_counter()
+    start, cpu_start = time.perf_counter(), time.process_time()
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
     scenario = training_scenario(profile, cfg.env_seed)
@@ -399,6 +399,7 @@ def train(profile: RobotProfile, cfg: TrainConfig = TrainConfig(),
         "final_train": {k[6:]: v for k, v in final.items() if k.startswith("train_")},
         "final_val_full_grid": evaluate(learner, cfg, val_set, full_grid=True),
         "wall_s": time.perf_counter() - start,
+        "cpu_s": time.process_time() - cpu_start,  # every thread of this process: > wall_s when it used several
         "config": dataclasses.asdict(cfg),
     }
     return TrainResult(model, history, metrics, scenario)

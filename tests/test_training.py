@@ -115,6 +115,19 @@ def test_train_command_writes_checkpoint_metrics_and_plot(tmp_path):
     metrics = json.loads((out / "locus_metrics.json").read_text())
     assert len(metrics["history"]) == 2 and metrics["train_env_seed"] == meta["train_env_seed"]
     assert (out / "locus_loss.png").stat().st_size > 1000
+    assert metrics["wall_s"] > 0 and metrics["cpu_s"] > 0
+
+
+def test_train_prints_plain_progress_lines_to_a_log(tmp_path):
+    """Not a TTY (a log file, CI): rich draws nothing until the end, so plain epoch lines go to stderr."""
+    import subprocess  # noqa: PLC0415
+    import sys  # noqa: PLC0415
+
+    proc = subprocess.run([sys.executable, "-c", "from locus_runtime.cli import main; main()", "train", "--profile", "paper", "--out",
+                           str(tmp_path / "run"), "--epochs", "2", "--samples", "200"],
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "train paper/locus: epoch 1/2 loss" in proc.stderr and "epoch 2/2" in proc.stderr, proc.stderr[-2000:]
 
 
 @pytest.mark.parametrize("profile,kind", [("paper", "locus"), ("turtlebot3_burger", "locus"), ("paper", "state_cbf")])

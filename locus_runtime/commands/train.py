@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import json
 import shlex
+import sys
+import time
 from pathlib import Path
 
 import typer
@@ -68,10 +70,19 @@ def train(
     columns = (TextColumn("[bold]train {task.fields[what]}"), BarColumn(), TextColumn("epoch {task.completed}/{task.total}"),
                TextColumn("loss {task.fields[loss]:.4f} val {task.fields[val]:.4f}"), TimeElapsedColumn(),
                TimeRemainingColumn())
+    log_every = max(1, epochs // 20)
+    started = time.perf_counter()
+
+    def progress(epoch: int, row: dict) -> None:
+        bar.update(task, completed=epoch + 1, loss=row["train_loss"], val=row["val_loss"])
+        if not sys.stderr.isatty() and ((epoch + 1) % log_every == 0 or epoch + 1 == epochs):
+            # a log file or CI gets plain lines (rich draws nothing there until the end)
+            print(f"train {robot.name}/{kind}: epoch {epoch + 1}/{epochs} loss {row['train_loss']:.4f} "
+                  f"val {row['val_loss']:.4f} {time.perf_counter() - started:.0f} s", file=sys.stderr, flush=True)
+
     with Progress(*columns) as bar:
         task = bar.add_task("train", total=epochs, what=f"{robot.name}/{kind}", loss=float("nan"), val=float("nan"))
-        result = run_training(robot, cfg, lambda epoch, row: bar.update(
-            task, completed=epoch + 1, loss=row["train_loss"], val=row["val_loss"]))
+        result = run_training(robot, cfg, progress)
 
     out.mkdir(parents=True, exist_ok=True)
     meta = metadata_for(robot, command=command, seed=seed, epochs=epochs, kind=kind, train_env_seed=env_seed,
@@ -81,7 +92,8 @@ def train(
         {"command": command, **result.metrics, "history": result.history}, indent=1))
     plot_losses(result.history, out / f"{kind}_loss.png", f"{robot.name} / {kind}: {command}")
     val = result.metrics["final_val_full_grid"]
-    typer.echo(f"wrote {out / f'{kind}.pt'} in {result.metrics['wall_s']:.0f} s — validation (full grid): "
+    typer.echo(f"wrote {out / f'{kind}.pt'} in {result.metrics['wall_s']:.0f} s wall, {result.metrics['cpu_s']:.0f} s "
+               f"CPU — validation (full grid): "
                f"loss {val['loss']:.4f}, safe {val['safe_acc']:.1%}, unsafe {val['unsafe_acc']:.1%}, "
                f"descent feasible {val['descent_ok']:.1%}")
 
