@@ -119,6 +119,11 @@ class GraphConfig:
             if spec.host and spec.host not in self.hosts:
                 raise ConfigError(f"nodes.{name}.host: unknown host {spec.host!r} "
                                   + (f"(hosts: {known})" if self.hosts else "(the graph declares no hosts)"))
+        world, bridge = self.nodes.get("sim_world"), self.nodes.get("motor_bridge")
+        if world and bridge and bridge.params.get("backend", "sim") == "sim" and world.host != bridge.host:
+            raise ConfigError(f"nodes.motor_bridge.host: the sim backend drives sim_world over a local socket "
+                              f"(the simulated motor cable), so both run on one host; sim_world is on "
+                              f"{world.host!r}, motor_bridge on {bridge.host!r}")
 
     def module_of(self, name: str) -> str:
         return self.nodes[name].module or f"nodes.{name}"

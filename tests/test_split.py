@@ -65,6 +65,8 @@ def test_hosts_say_who_runs_what_and_where_each_connects():
     (lambda d: d["hosts"]["laptop"].update(connect="10.0.0.2:7447"), "hosts.laptop.connect: expected tcp/"),
     (lambda d: d["hosts"]["laptop"].update(rooter=True), "hosts.laptop.rooter: unknown key"),
     (lambda d: d.pop("hosts"), "nodes.motor_bridge.host: unknown host 'robot' (the graph declares no hosts)"),
+    (lambda d: d["nodes"].update(sim_world={"host": "laptop"}), "nodes.motor_bridge.host: the sim backend drives "
+                                                                "sim_world over a local socket"),
 ])
 def test_a_bad_split_fails_at_load_naming_the_key(change, key):
     data = split_dict()
