@@ -82,10 +82,15 @@ class _Watch:
         self.trajectory: list[list[float]] = []
         self.timeline = Timeline()
 
-    def on_status(self, raw) -> None:
+    @staticmethod
+    def _decoded(raw, typename: str):
         try:
-            s = raw.decode("locus_msgs/msg/SimStatus")
+            return raw.decode(typename)
         except ValueError:
+            return None
+
+    def on_status(self, raw) -> None:
+        if (s := self._decoded(raw, "locus_msgs/msg/SimStatus")) is None:
             return
         with self.lock:
             self.status = s
@@ -93,9 +98,7 @@ class _Watch:
             self.timeline.add("sim_status", s)
 
     def on_mode(self, raw) -> None:
-        try:
-            msg = raw.decode("locus_msgs/msg/ModeState")
-        except ValueError:
+        if (msg := self._decoded(raw, "locus_msgs/msg/ModeState")) is None:
             return
         with self.lock:
             self.mode, self.mode_name = int(msg.mode), msg.mode_name
@@ -103,12 +106,9 @@ class _Watch:
             self.timeline.add("mode", msg)
 
     def on_cert(self, raw) -> None:
-        try:
-            msg = raw.decode("locus_msgs/msg/CertificateState")
-        except ValueError:
-            return
-        with self.lock:
-            self.timeline.add("certificates", msg)
+        if (msg := self._decoded(raw, "locus_msgs/msg/CertificateState")) is not None:
+            with self.lock:
+                self.timeline.add("certificates", msg)
 
 
 def status_line(watch: _Watch) -> str:

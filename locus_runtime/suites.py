@@ -108,12 +108,12 @@ def _rotated(obstacles, start, goal, yaw: float, offset: np.ndarray):
     return out, move(start), move(goal)
 
 
-def reachable(world: Worlds, start, clearance: float, span: float = 3.0, step: float = 0.08) -> np.ndarray:
+def reachable(world: Worlds, start, clearance: float, half_width: float, step: float = 0.08) -> np.ndarray:
     """Centres (N, 2) of the grid cells reachable from `start` through cells with at least `clearance`
-    (true clearance), within `span` m of it plus the layout: the free space inside the building."""
-    lo = np.asarray(start, dtype=np.float64) - span - 6.0
-    xs = np.arange(lo[0], lo[0] + 2 * (span + 6.0), step)
-    ys = np.arange(lo[1], lo[1] + 2 * (span + 6.0), step)
+    (true clearance), on a square grid of ±half_width around it: the free space inside the building."""
+    lo = np.asarray(start, dtype=np.float64) - half_width
+    xs = np.arange(lo[0], lo[0] + 2 * half_width, step)
+    ys = np.arange(lo[1], lo[1] + 2 * half_width, step)
     grid = np.stack(np.meshgrid(xs, ys, indexing="ij"), -1)
     free = world.clearance(grid.reshape(1, -1, 2))[0].reshape(len(xs), len(ys)) >= clearance
     si, sj = int(round((start[0] - lo[0]) / step)), int(round((start[1] - lo[1]) / step))
@@ -133,7 +133,8 @@ def reachable(world: Worlds, start, clearance: float, span: float = 3.0, step: f
 
 def connected(world: Worlds, start, goal, clearance: float, step: float = 0.08) -> bool:
     """A grid path from start to goal whose every cell has at least `clearance` (true clearance)."""
-    cells = reachable(world, start, clearance, span=float(np.linalg.norm(np.subtract(goal, start))) / 2, step=step)
+    half_width = float(np.linalg.norm(np.subtract(goal, start))) / 2 + 6.0  # the layout reaches beyond the goal
+    cells = reachable(world, start, clearance, half_width, step=step)
     return len(cells) > 0 and float(np.linalg.norm(cells - np.asarray(goal), axis=1).min()) <= step
 
 

@@ -63,11 +63,15 @@ def _finite(name: str, *values: Any) -> None:
             raise Invalid("non_finite", f"{name} is not finite")
 
 
-def _bounded(name: str, bound: float, *values: float) -> None:
-    _finite(name, *values)
-    for v in values:
-        if abs(float(v)) > bound:
-            raise Invalid("out_of_range", f"|{name}| = {abs(float(v)):.3g} > {bound:g}")
+def _bounded(name: str, bound: float, *values: Any) -> None:
+    """Scalars or arrays, all finite and within ±bound (checked in one numpy pass: certificates carry
+    hundreds of values and every node in the control loop decodes them)."""
+    flat = np.concatenate([np.ravel(np.asarray(v, dtype=np.float64)) for v in values])
+    if not np.isfinite(flat).all():
+        raise Invalid("non_finite", f"{name} is not finite")
+    over = np.abs(flat) > bound
+    if over.any():
+        raise Invalid("out_of_range", f"|{name}| = {abs(float(flat[over][0])):.3g} > {bound:g}")
 
 
 def _stamp(stamp, now: float | None, limits: Limits) -> None:
@@ -156,8 +160,8 @@ def _certificates(msg, limits: Limits, now: float | None) -> None:
     _finite("certificate timing", msg.scan_age_s, msg.compute_ms)
     if msg.goal_range < 0 or msg.scan_age_s < 0:
         raise Invalid("out_of_range", "negative goal_range or scan_age_s")
-    _bounded("candidate inputs", MAX_SPEED, *arrays["candidate_v"], *arrays["candidate_omega"])
-    _bounded("certificate values", MAX_CERT_VALUE, msg.h, msg.v, *arrays["h_next"], *arrays["v_next"])
+    _bounded("candidate inputs", MAX_SPEED, arrays["candidate_v"], arrays["candidate_omega"])
+    _bounded("certificate values", MAX_CERT_VALUE, msg.h, msg.v, arrays["h_next"], arrays["v_next"])
 
 
 def _wheel_command(msg, limits: Limits, now: float | None) -> None:

@@ -130,7 +130,7 @@ def calibration(model, profile: RobotProfile, samples: int = 20_000, seed: int =
         worlds = Worlds(scenarios)
         xy = []
         for e, sc in enumerate(scenarios):
-            cells = reachable(worlds.subset(np.array([e])), sc.start[:2], 1e-3, span=6.0)
+            cells = reachable(worlds.subset(np.array([e])), sc.start[:2], 1e-3, half_width=12.0)
             xy.append(cells[rng.integers(0, len(cells), per_env)] + rng.uniform(-0.04, 0.04, (per_env, 2)))
         xy = np.stack(xy)
         clearance = worlds.clearance(xy).reshape(-1)

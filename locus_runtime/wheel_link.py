@@ -71,7 +71,7 @@ class CableSender:
         self.seq += 1
         try:
             self.sock.sendto(encode(WheelFrame(self.seq, left, right, source_stamp)), self.path)
-        except (FileNotFoundError, ConnectionRefusedError, BlockingIOError, OSError):
+        except OSError:
             self.unreachable += 1  # sim_world not up yet, or gone: the plant's heartbeat rule covers it
             return False
         self.sent += 1

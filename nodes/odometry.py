@@ -53,10 +53,11 @@ class Odometry(Node):
 
     def on_imu(self, msg, raw) -> None:
         self.yaw.add(m.stamp_seconds(msg.header.stamp), m.yaw_of(msg.orientation))
-        if self.waiting is not None and self.yaw.at(m.stamp_seconds(self.waiting[0].header.stamp)) is not WAIT:
+        yaw = self.yaw.at(m.stamp_seconds(self.waiting[0].header.stamp)) if self.waiting is not None else WAIT
+        if yaw is not WAIT:
             waiting, self.waiting = self.waiting, None
             try:
-                self.integrate(*waiting)
+                self.integrate(*waiting, yaw)
             except Invalid as exc:  # the wheel reading's fault, not this IMU sample's
                 self.malformed("wheel_state", getattr(exc, "reason", "rejected"), exc)
 
@@ -66,19 +67,18 @@ class Odometry(Node):
         self.log("goal", x=x, y=y)
 
     def on_wheels(self, msg, raw) -> None:
-        if self.params.use_imu and self.yaw.at(m.stamp_seconds(msg.header.stamp)) is WAIT:
+        yaw = self.yaw.at(m.stamp_seconds(msg.header.stamp)) if self.params.use_imu else None
+        if yaw is WAIT:
             older, self.waiting = self.waiting, (msg, raw)
             if older is not None:  # its IMU sample never came: integrate it on the wheels alone
-                self.integrate(*older, imu=False)
+                self.integrate(*older, yaw=None)
             return
-        self.integrate(msg, raw)
+        self.integrate(msg, raw, yaw)
 
-    def integrate(self, msg, raw, imu: bool = True) -> None:
+    def integrate(self, msg, raw, yaw: float | None) -> None:
         t = m.stamp_seconds(msg.header.stamp)
-        yaw = self.yaw.at(t) if self.params.use_imu and imu else None
         resyncs = self.odom.resyncs
-        pose = self.odom.update(t, int(msg.left_ticks), int(msg.right_ticks),  # absurd: raises, counted, dropped
-                                None if yaw is WAIT else yaw)
+        pose = self.odom.update(t, int(msg.left_ticks), int(msg.right_ticks), yaw)  # absurd: raises, counted, dropped
         if self.odom.resyncs != resyncs:
             self.log("odometry_resync", level="warn", t=t, reason="a consistent run of refused wheel readings "
                      "(a stall, a restarted board or clock) is the new reference")

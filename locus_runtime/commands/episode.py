@@ -9,6 +9,13 @@ from pathlib import Path
 
 import typer
 
+# the options every episode command (`locus sim`, `locus rehearse`) takes alike
+CheckpointOpt = typer.Option(None, help="certificates checkpoint (default: the profile's shipped one)")
+OutcomeJsonOpt = typer.Option(None, "--json", help="outcome JSON path (default: in the run folder)")
+PngOpt = typer.Option(None, help="trajectory PNG path (default: in the run folder)")
+HeadlessOpt = typer.Option(False, help="no live status line: plain progress lines (for CI / logs)")
+VerboseOpt = typer.Option(False, "-v", "--verbose", help="stream every node's log lines")
+
 
 def resolve_checkpoint(graph, profile) -> Path:
     """The graph's checkpoint, else the profile's shipped one; a clear error if it does not exist."""

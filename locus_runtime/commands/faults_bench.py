@@ -16,7 +16,6 @@ import signal
 import tempfile
 import threading
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import typer
@@ -31,14 +30,12 @@ CAUSES = (("[motor_bridge]", " zeroed "), ("[launcher]", " failsafe "), ("[sim_w
           ("[fault_monitor]", " estop_engaged "))
 
 
-@dataclass
 class Trial:
     """One launch of the graph with the log lines it printed, each with the monotonic time it arrived."""
-    lines: list[tuple[float, str]] = field(default_factory=list)
-    lock: threading.Lock = field(default_factory=threading.Lock)
-    changed: threading.Condition = None
 
-    def __post_init__(self):
+    def __init__(self):
+        self.lines: list[tuple[float, str]] = []
+        self.lock = threading.Lock()
         self.changed = threading.Condition(self.lock)
 
     def sink(self, line: str) -> None:

@@ -7,6 +7,8 @@ from typing import Optional
 
 import typer
 
+from locus_runtime.commands.episode import CheckpointOpt, HeadlessOpt, OutcomeJsonOpt, PngOpt, VerboseOpt
+
 app = typer.Typer()
 
 
@@ -16,14 +18,14 @@ def rehearse(
     scenario: str = typer.Option("tb3_room", help="scenario name in configs/scenarios/ or a YAML path"),
     graph: Optional[str] = typer.Option(None, help="hardware graph (default: the profile's, configs/<profile>.yaml)"),
     lidar: Optional[str] = typer.Option(None, help="fake lidar model lds01|lds02 (default: the graph's)"),
-    checkpoint: Optional[Path] = typer.Option(None, help="certificates checkpoint (default: the profile's shipped one)"),
+    checkpoint: Optional[Path] = CheckpointOpt,
     timeout: Optional[float] = typer.Option(None, help="time limit in s (default: the profile's episode length)"),
-    json_path: Optional[Path] = typer.Option(None, "--json", help="outcome JSON path (default: in the run folder)"),
-    png: Optional[Path] = typer.Option(None, help="trajectory PNG path (default: in the run folder)"),
+    json_path: Optional[Path] = OutcomeJsonOpt,
+    png: Optional[Path] = PngOpt,
     out: Optional[Path] = typer.Option(None, help="run folder (default: runs/rehearse/<profile>-<time>)"),
     record: Optional[Path] = typer.Option(None, help="record the whole bus to this MCAP file"),
-    headless: bool = typer.Option(False, help="no live status line: plain progress lines (for CI / logs)"),
-    verbose: bool = typer.Option(False, "-v", "--verbose", help="stream every node's log lines"),
+    headless: bool = HeadlessOpt,
+    verbose: bool = VerboseOpt,
 ):
     """Run the hardware graph (lds_driver, OpenCR bridge, odometry, evaluator, supervisor, fault monitor)
     against fake LDS and OpenCR devices on pseudo-terminals; print and save the outcome like `locus sim`."""

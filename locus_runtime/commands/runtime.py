@@ -13,6 +13,8 @@ from typing import Optional
 
 import typer
 
+from locus_runtime.commands.episode import CheckpointOpt, HeadlessOpt, OutcomeJsonOpt, PngOpt, VerboseOpt
+
 from locus_runtime.commands.bench import bench_app
 from locus_runtime.commands.options import EndpointOpt, RobotOpt, robot_bus
 
@@ -33,16 +35,16 @@ ViewPortOpt = typer.Option(8765, "--view-port", help="the viewer's WebSocket por
 @app.command()
 def sim(
     scenario: Optional[str] = typer.Option(None, help="scenario name (scenarios/ on the config path) or a YAML path"),
-    checkpoint: Optional[Path] = typer.Option(None, help="certificates checkpoint (default: the profile's shipped one)"),
-    json_path: Optional[Path] = typer.Option(None, "--json", help="outcome JSON path (default: in the run folder)"),
-    png: Optional[Path] = typer.Option(None, help="trajectory PNG path (default: in the run folder)"),
+    checkpoint: Optional[Path] = CheckpointOpt,
+    json_path: Optional[Path] = OutcomeJsonOpt,
+    png: Optional[Path] = PngOpt,
     timeout: Optional[float] = typer.Option(None, help="sim-time limit in s (default: the profile's episode length)"),
     speed: Optional[float] = typer.Option(None, help="sim speed relative to real time (sim clock all nodes follow)"),
     graph: Path = typer.Option(Path(DEFAULT_GRAPH), help="graph name on the config path, or a YAML path"),
     out: Optional[Path] = typer.Option(None, help="run folder (default: runs/sim/<scenario>-<time>)"),
-    headless: bool = typer.Option(False, help="no live status line: plain progress lines (for CI / logs)"),
+    headless: bool = HeadlessOpt,
     record: Optional[Path] = typer.Option(None, help="record the whole bus to this MCAP file (`locus check` re-runs it)"),
-    verbose: bool = typer.Option(False, "-v", "--verbose", help="stream every node's log lines"),
+    verbose: bool = VerboseOpt,
     secure: Optional[Path] = SecureOpt,
     view: bool = ViewOpt,
     view_port: int = ViewPortOpt,
