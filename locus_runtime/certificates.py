@@ -1,7 +1,18 @@
 """Learned certificates: the observation-space CBF h(o) and CLF V(ρ, φ), and their checkpoint format.
 
-h(o) = h_σ(max_i e_θ(o_i)) − min_i ‖o_i‖ + d_c   (h ≤ 0 safe; permutation invariant over points)
-V(ρ, φ) = ½ V_ω(ρ, sin φ, cos φ)² + ρ² + ½(1 − cos φ)   (V ≥ 0; the square keeps V_ω's term ≥ 0)
+h(o) = r_h(h_σ(max_i e_θ(o_i))) − min_i ‖o_i‖ + d_c   (h ≤ 0 safe; permutation invariant over points)
+V(ρ, φ) = ½ r_V(V_ω(ρ̃, sin φ, cos φ))² + ρ² + ½(1 − cos φ)   (V ≥ 0; the square keeps V_ω's term ≥ 0)
+
+The learned parts are bounded by construction (`Bounds`), so they cannot run away outside the worlds
+they were trained in:
+- r_h squashes h's residual into (−below, above): h > 0 needs a return nearer than d_c + above, and
+  h ≤ 0 needs every return at least d_c − below away, whatever the network learned.
+- ρ̃ = R·tanh(ρ/R) saturates the goal range V_ω sees beyond the training goals' reach R, and r_V
+  squashes V_ω into (−v_bound, v_bound): V ≤ prior + ½·v_bound², so V grows like its prior for far goals.
+- The prior's heading term may grow with range (`Bounds.heading_gain` k: ½(1 − cos φ)(1 + kρ²)). With
+  the paper's k = 0, a robot 15 m from its goal and facing away gains almost nothing in V by turning,
+  fails the CLF condition and explores; with k = 1 turning toward a far goal is progress.
+Checkpoints from before the bounds (no `certificate` metadata) load unbounded, as they were trained.
 
 A checkpoint is one torch file holding the weights and a metadata dict (profile, rays, d_c, α_h,
 α_V, candidate grid, training command, seed, metrics); `load_checkpoint` refuses to load it into a
@@ -9,7 +20,9 @@ configuration it was not trained for.
 """
 from __future__ import annotations
 
+import dataclasses
 import math
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -32,11 +45,56 @@ def mlp(sizes: list[int]) -> nn.Sequential:
     return nn.Sequential(*layers)
 
 
-def goal_features(goal: torch.Tensor) -> torch.Tensor:
-    """Goal (…, 2) in the robot frame → (ρ, sin φ, cos φ), φ the bearing of the goal."""
+def goal_features(goal: torch.Tensor, reach: float | None = None) -> torch.Tensor:
+    """Goal (…, 2) in the robot frame → (ρ̃, sin φ, cos φ), φ the bearing of the goal.
+
+    ρ̃ = ρ, or with `reach` R: R·tanh(ρ/R), ≈ ρ near the robot and never beyond R.
+    """
     rho = goal.norm(dim=-1, keepdim=True)
     unit = goal / rho.clamp_min(1e-9)
-    return torch.cat([rho, unit[..., 1:2], unit[..., 0:1]], -1)
+    seen = rho if reach is None else reach * torch.tanh(rho / reach)
+    return torch.cat([seen, unit[..., 1:2], unit[..., 0:1]], -1)
+
+
+def squash(x: torch.Tensor, below: float, above: float) -> torch.Tensor:
+    """x squashed into (−below, above): b·tanh(x/b) with b = above for x ≥ 0 and below for x < 0.
+
+    Slope 1 at 0 from both sides (so a residual trained near zero barely changes), never reaching
+    the bounds.
+    """
+    return torch.where(x >= 0, above * torch.tanh(x / above), below * torch.tanh(x / below))
+
+
+@dataclass(frozen=True)
+class Bounds:
+    """How far the learned residuals may move h and V from their priors (metres; see module doc)."""
+
+    h_below: float  # h ≤ 0 needs every return ≥ d_c − h_below away
+    h_above: float  # h > 0 needs a return < d_c + h_above away
+    goal_reach: float  # ρ beyond which V_ω sees no change (the training goals' reach)
+    v_bound: float  # |V_ω| < v_bound: V − prior < ½·v_bound²
+    heading_gain: float = 0.0  # k in V's prior ρ² + ½(1 − cos φ)(1 + k·ρ²); 0 is the paper's prior
+
+    def __post_init__(self):
+        for key in ("h_below", "h_above", "goal_reach", "v_bound"):
+            value = getattr(self, key)
+            if not (math.isfinite(value) and value > 0):
+                raise ConfigError(f"certificate.{key}: must be a positive number, got {value}")
+        if not (math.isfinite(self.heading_gain) and self.heading_gain >= 0):
+            raise ConfigError(f"certificate.heading_gain: must be a number >= 0, got {self.heading_gain}")
+
+    @classmethod
+    def for_profile(cls, profile: RobotProfile, goal_reach: float) -> "Bounds":
+        """The shipped choice: h's residual may move the boundary by a quarter of d_c either way (so
+        h > 0 needs a return nearer than 1.25·d_c, and h ≤ 0 every return beyond 0.75·d_c); V_ω up to
+        √2·reach, so that V ≤ 2× its prior at ρ ≥ reach.
+
+        Measured: an outward bound of min(d_c, d_safe − d_c) let training push h up to it between d_c
+        and d_safe, where no label holds it; the robot then treated gaps narrower than 2·d_safe as walls."""
+        d_c = profile.collision_margin
+        return cls(h_below=0.25 * d_c, h_above=0.25 * d_c,
+                   goal_reach=float(goal_reach), v_bound=math.sqrt(2.0) * float(goal_reach),
+                   heading_gain=profile.controller.clf_heading_gain)
 
 
 def start_at_prior(cbf_head: nn.Sequential, clf_net: nn.Sequential) -> None:
@@ -55,9 +113,10 @@ def start_at_prior(cbf_head: nn.Sequential, clf_net: nn.Sequential) -> None:
 class Certificates(nn.Module):
     """oCBF + oCLF. `h` takes lidar points (…, R, 2); `V` takes the goal in the robot frame (…, 2)."""
 
-    def __init__(self, collision_margin: float, hidden: int = HIDDEN):
+    def __init__(self, collision_margin: float, hidden: int = HIDDEN, bounds: Bounds | None = None):
         super().__init__()
         self.collision_margin = float(collision_margin)
+        self.bounds = bounds
         self.encoder = mlp([2, hidden, hidden, hidden])
         self.cbf_head = mlp([hidden, hidden, hidden, 1])
         self.clf_net = mlp([3, hidden, hidden, 1])
@@ -85,12 +144,23 @@ class Certificates(nn.Module):
         z = torch.relu(second(z))
         code = third(z).amax(dim=1)  # n, m, 48
         nearest = (points[:, :, None, :] - motions[None, None, :, :2]).norm(dim=-1).amin(dim=1)
-        return self.cbf_head(code).squeeze(-1) - nearest + self.collision_margin
+        return self.h_residual(self.cbf_head(code).squeeze(-1)) - nearest + self.collision_margin
+
+    def h_residual(self, raw: torch.Tensor) -> torch.Tensor:
+        """The learned part of h, bounded (identity for an unbounded legacy checkpoint)."""
+        return raw if self.bounds is None else squash(raw, self.bounds.h_below, self.bounds.h_above)
 
     def V(self, goal: torch.Tensor) -> torch.Tensor:
-        f = goal_features(goal)
-        rho, cos_phi = f[..., 0], f[..., 2]
-        return 0.5 * self.clf_net(f).squeeze(-1) ** 2 + rho**2 + 0.5 * (1 - cos_phi)
+        reach = None if self.bounds is None else self.bounds.goal_reach
+        f = goal_features(goal, reach)
+        rho = goal.norm(dim=-1)
+        residual = self.clf_net(f).squeeze(-1)
+        if self.bounds is not None:
+            residual = squash(residual, self.bounds.v_bound, self.bounds.v_bound)
+        heading = 0.5 * (1 - f[..., 2])
+        if self.bounds is not None and self.bounds.heading_gain:
+            heading = heading * (1 + self.bounds.heading_gain * rho**2)
+        return 0.5 * residual**2 + rho**2 + heading
 
 
 class StateCertificates(nn.Module):
@@ -99,6 +169,7 @@ class StateCertificates(nn.Module):
     def __init__(self, collision_margin: float, hidden: int = HIDDEN):
         super().__init__()
         self.collision_margin = float(collision_margin)
+        self.bounds = None  # V is shared with Certificates; the baseline keeps the paper's unbounded form
         self.cbf_net = mlp([4, hidden, hidden, hidden, 1])
         self.clf_net = mlp([3, hidden, hidden, 1])
 
@@ -165,6 +236,8 @@ def save_checkpoint(path: str | Path, model: nn.Module, meta: dict) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     kind = "state_cbf" if isinstance(model, StateCertificates) else "locus"
+    if kind == "locus" and model.bounds is not None:
+        meta = {**meta, "certificate": dataclasses.asdict(model.bounds)}
     torch.save({"format": "locus-checkpoint-1", "kind": kind, "metadata": meta,
                 "state_dict": without_subnormals(model.state_dict())}, path)
 
@@ -180,8 +253,11 @@ def load_checkpoint(path: str | Path, profile: RobotProfile | None = None) -> tu
     meta = blob["metadata"]
     if profile is not None:
         check_compatible(meta, profile, source=str(path))
-    cls = StateCertificates if blob["kind"] == "state_cbf" else Certificates
-    model = cls(meta["collision_margin"])
+    if blob["kind"] == "state_cbf":
+        model = StateCertificates(meta["collision_margin"])
+    else:
+        bounds = meta.get("certificate")
+        model = Certificates(meta["collision_margin"], bounds=None if bounds is None else Bounds(**bounds))
     model.load_state_dict(without_subnormals(blob["state_dict"]))
     model.eval()
     return model, meta

@@ -85,6 +85,11 @@ class HybridController:
         self.profile = profile
         self.cfg = profile.controller
         self.grid = profile.grid().astype(np.float64)
+        # per-candidate constants of the costs, computed once (a decision is ~40 small numpy ops)
+        self._norm_u = np.linalg.norm(self.grid, axis=1)[None, :]
+        self._omega_frac = self.grid[None, :, 1] / profile.omega_max
+        self._v_squared = self.grid[None, :, 0] ** 2
+        self._moving = (self.grid != 0).any(1)[None, :]  # standing still explores nothing: a deadlock
 
     def cbf_violation(self, vals: CandidateValues) -> np.ndarray:
         """(B, K): h' − (1 − α_h) h; ≤ 0 where the CBF condition holds."""
@@ -93,7 +98,7 @@ class HybridController:
     def goal_cost(self, vals: CandidateValues, cbf_viol: np.ndarray) -> np.ndarray:
         l1, l2, l3 = self.cfg.goal_lambdas
         clf_viol = vals.V_next - self.cfg.alpha_v * vals.V[:, None]
-        norm_u = np.linalg.norm(self.grid, axis=1)[None, :]
+        norm_u = self._norm_u
         clf_term = clf_viol if self.cfg.clf_term == "linear" else leaky_relu(clf_viol, self.cfg.leak)
         return l1 * norm_u + l2 * clf_term + l3 * leaky_relu(cbf_viol, self.cfg.leak)
 
@@ -102,13 +107,12 @@ class HybridController:
         """Unnormalised log-probabilities; −inf where the paper's distribution is zero (and at "stop")."""
         l1, l2, l3 = self.cfg.explore_lambdas
         band = np.abs(vals.h_next - h0[:, None]) - self.cfg.eps_h
-        w = self.grid[None, :, 1] / self.profile.omega_max
+        w = self._omega_frac
         energy = (l1 * leaky_relu(cbf_viol, self.cfg.leak) + l2 * leaky_relu(band, self.cfg.leak)
-                  + l3 * self.grid[None, :, 0] ** 2 + self.cfg.explore_turn_penalty * w**2)
+                  + l3 * self._v_squared + self.cfg.explore_turn_penalty * w**2)
         if turn is not None:
             energy = energy - self.cfg.explore_turn_bias * turn[:, None] * w
-        moving = (self.grid != 0).any(1)[None, :]  # standing still explores nothing: a deadlock
-        return np.where((cbf_viol <= 0) & (band < 0) & moving, -energy, -np.inf)
+        return np.where((cbf_viol <= 0) & (band < 0) & self._moving, -energy, -np.inf)
 
     def select(self, vals: CandidateValues, state: HybridState, rng: np.random.Generator) -> tuple[Decision, HybridState]:
         b = len(vals.h)
@@ -131,7 +135,9 @@ class HybridController:
         clf_fails = vals.V_next[rows, choice] - self.cfg.alpha_v * vals.V > 0
         enter = (mode == GOAL_SEEKING) & clf_fails
         mode[enter], h0[enter], V0[enter] = EXPLORATORY, vals.h[enter], vals.V[enter]
-        turn[enter] = rng.choice([-1.0, 1.0], int(enter.sum()))
+        entering = int(enter.sum())
+        if entering:  # a draw of none leaves the generator as it is: skipping it changes no later draw
+            turn[enter] = rng.choice([-1.0, 1.0], entering)
 
         explore = mode == EXPLORATORY
         if explore.any():

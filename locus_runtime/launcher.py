@@ -95,7 +95,7 @@ def format_line(name: str, line: str) -> str:
         return f"[{name}] {line}"
     level = rec.pop("level", "info")
     event = rec.pop("event", "")
-    rec.pop("node", None)
+    name = rec.pop("node", None) or name  # a composed process's lines say which of its nodes spoke
     rec.pop("t", None)
     extra = " ".join(f"{k}={v}" for k, v in rec.items())
     tag = "" if level == "info" else f"{level.upper()} "
@@ -104,13 +104,20 @@ def format_line(name: str, line: str) -> str:
 
 def is_ready_line(line: str) -> bool:
     """A JSON log line with event `ready` (nodes, router and recorder all log one)."""
+    return ready_node(line) is not None
+
+
+def ready_node(line: str) -> str | None:
+    """Who logged this `ready` line (its `node` field, '' if none); None for any other line."""
     if '"ready"' not in line:
-        return False
+        return None
     try:
         rec = json.loads(line)
     except ValueError:
-        return False
-    return isinstance(rec, dict) and rec.get("event") == "ready"
+        return None
+    if not isinstance(rec, dict) or rec.get("event") != "ready":
+        return None
+    return str(rec.get("node", ""))
 
 
 @dataclass
@@ -120,8 +127,16 @@ class Proc:
     tail: deque = field(default_factory=lambda: deque(maxlen=40))
     reader: threading.Thread | None = None
     reported: bool = False
-    ready: threading.Event = field(default_factory=threading.Event)  # logged its `ready` event
+    ready: threading.Event = field(default_factory=threading.Event)  # logged its `ready` event (all members)
     failsafe: Callable[[], str] | None = None  # zeroes the actuators it drove, should it die unasked
+    members: list[str] = field(default_factory=list)  # the graph nodes it runs (composed: several)
+    ready_members: set = field(default_factory=set)
+    failsafe_node: str = ""  # the member whose actuators `failsafe` zeroes
+
+    def note_ready(self, node: str) -> None:
+        self.ready_members.add(node if len(self.members) > 1 else self.name)
+        if len(self.members) <= 1 or self.ready_members >= set(self.members):
+            self.ready.set()
 
     @property
     def pid(self) -> int:
@@ -140,6 +155,10 @@ class Launcher:
         the router enforces the graph's access control (locus_runtime/security.py)."""
         graph.check_host(host)
         self.secure = Path(secure).resolve() if secure else None
+        composed = sorted({spec.process for spec in graph.nodes.values() if spec.process})
+        if self.secure is not None and composed:  # one session would carry several nodes' identities
+            raise ConfigError(f"--secure: process {composed[0]!r} composes nodes into one Zenoh session, and "
+                              "--secure gives each node its own identity; remove `process:` to run secured")
         if self.secure is not None:
             graph = security.secure_graph(graph, self.secure, host)
             endpoint = security.tls_endpoint(endpoint) if endpoint else None
@@ -174,7 +193,7 @@ class Launcher:
         """Where this host's processes reach the router (loopback on the router's host)."""
         return self.connect
 
-    def _spawn(self, name: str, args: list[str]) -> Proc:
+    def _spawn(self, name: str, args: list[str], members: list[str] | None = None) -> Proc:
         env = dict(os.environ, **{PARENT_ENV: str(os.getpid()), "PYTHONUNBUFFERED": "1"})
         if self.secure is not None:  # this process's identity (the router's also carries the access rules)
             env[OVERRIDES_ENV] = str(security.overrides_file(self.secure, name, self.graph, self.run_dir))
@@ -182,7 +201,7 @@ class Launcher:
             env["PYTHONPATH"] = os.pathsep.join([str(REPO_ROOT), *filter(None, env.get("PYTHONPATH", "").split(os.pathsep))])
         popen = subprocess.Popen([self.python, *args], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env,
                                  start_new_session=True, text=True, bufsize=1)  # the user's cwd, like the launcher
-        proc = Proc(name, popen)
+        proc = Proc(name, popen, members=members or [name])
         proc.reader = threading.Thread(target=self._pump, args=(proc,), daemon=True)
         proc.reader.start()
         self.procs.append(proc)
@@ -192,13 +211,14 @@ class Launcher:
         for line in proc.popen.stdout:
             line = line.rstrip("\n")
             proc.tail.append(line)
-            if not proc.ready.is_set() and is_ready_line(line):
-                proc.ready.set()
+            if not proc.ready.is_set() and (who := ready_node(line)) is not None:
+                proc.note_ready(who)
             formatted = format_line(proc.name, line)
             self.lines.append(formatted)
             self.sink(formatted)
         code = proc.popen.wait()
-        if proc.failsafe is not None and proc.ready.is_set() and not self.stopping:  # it may have driven
+        drove = proc.failsafe_node in proc.ready_members  # ready: it may have driven
+        if proc.failsafe is not None and drove and not self.stopping:
             self._run_failsafe(proc, code)
 
     def _run_failsafe(self, proc: Proc, code: int) -> None:
@@ -250,11 +270,16 @@ class Launcher:
                 if rec.popen.poll() is not None or time.monotonic() > deadline:
                     self.stop()
                     raise RuntimeError(f"the recorder did not start within {timeout} s:\n" + "\n".join(rec.tail))
-        for name in self.graph.nodes_on(self.host):
-            failsafe = self._failsafe_for(name)
-            proc = self._spawn(name, ["-m", self.graph.module_of(name), "--config", str(self.graph_path), "--name",
-                                      name, "--endpoint", self.endpoint])
-            proc.failsafe = failsafe
+        for process, members in self.graph.processes_on(self.host).items():
+            if self.graph.nodes[members[0]].process:  # composed (docs/runtime.md): one session, one process
+                args = ["-m", "nodes.container", "--config", str(self.graph_path), "--process", process]
+            else:
+                args = ["-m", self.graph.module_of(process), "--config", str(self.graph_path), "--name", process]
+            actuators = {n: f for n in members if (f := self._failsafe_for(n)) is not None}
+            proc = self._spawn(process, [*args, "--endpoint", self.endpoint], members)
+            if actuators:
+                proc.failsafe_node = next(iter(actuators))
+                proc.failsafe = lambda fs=tuple(actuators.values()): "; ".join(f() for f in fs)
 
     def dead(self) -> list[Proc]:
         """Processes that exited (each reported once through the sink)."""
@@ -277,8 +302,8 @@ class Launcher:
         self.stopping = True
         waiters = {n for n, spec in self.graph.nodes.items() if spec.params.get("start_after")}
         infra = ("router", RECORDER)
-        nodes = [p for p in self.procs if p.name not in infra and p.name not in waiters]
-        last_nodes = [p for p in self.procs if p.name in waiters]
+        last_nodes = [p for p in self.procs if waiters.intersection(p.members)]
+        nodes = [p for p in self.procs if p.name not in infra and not waiters.intersection(p.members)]
         recorders = [p for p in self.procs if p.name == RECORDER]
         routers = [p for p in self.procs if p.name == "router"]
         for group in (nodes, last_nodes, recorders, routers):
@@ -306,7 +331,8 @@ class Launcher:
         return all(p.popen.poll() is not None for p in self.procs if p.name not in ("router", RECORDER))
 
     def pids(self) -> dict[str, int]:
-        return {p.name: p.pid for p in self.procs}
+        """Process id of the router, the recorder and every node (the nodes of a composed process share one)."""
+        return {name: p.pid for p in self.procs for name in p.members}
 
     def __enter__(self) -> "Launcher":
         self.start()

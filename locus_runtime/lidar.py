@@ -84,7 +84,7 @@ def _corrupt(ranges: np.ndarray, cfg: LidarConfig, rng: np.random.Generator) -> 
         ranges = np.where(finite, np.clip(ranges, 0.0, cfg.max_range), ranges)
     if cfg.spurious_rate > 0:
         spur = rng.random(ranges.shape) < cfg.spurious_rate
-        upper = np.minimum(ranges, cfg.max_range)
+        upper = np.clip(ranges, cfg.range_min, cfg.max_range)  # a return nearer than range_min stays one
         ranges[spur] = rng.uniform(cfg.range_min, upper[spur])
     if cfg.dropout_rate > 0:
         ranges[rng.random(ranges.shape) < cfg.dropout_rate] = np.inf

@@ -11,6 +11,7 @@ import warnings
 import numpy as np
 import torch
 
+from locus_runtime.certificates import Certificates
 from locus_runtime.controller import CandidateValues
 from locus_runtime.dynamics import arc_motion
 
@@ -40,25 +41,50 @@ def certificate_values(model, points: torch.Tensor, goal: torch.Tensor, motions:
     return h_all[:, 0], v_all[:, 0], h_all[:, 1:], v_all[:, 1:]
 
 
-CHUNK = 32  # robots per encoder call: keeps the (chunk·R·K·48) activations in cache
+CHUNK = 16  # robots per encoder pass: keeps the (chunk·R·(K+1), 48) activations in cache
 
 
-class _Values(torch.nn.Module):
-    def __init__(self, model, motions: torch.Tensor):
+class _Tail(torch.nn.Module):
+    """The small, many-op end of `certificate_values`, traced: the max-pool and `cbf_head` on the
+    encoder's last layer (B, R, F·H), then h (`model.h_residual`, the nearest return) and `model.V` of
+    the goal seen from every frame (~45 ops: half the time traced). h and V come back stacked
+    (2, B, F): one conversion to numpy."""
+
+    def __init__(self, model, origins: torch.Tensor, rotation: torch.Tensor, last_bias: torch.Tensor):
         super().__init__()
         self.model = model
-        self.register_buffer("motions", motions)
+        self.register_buffer("origins", origins)
+        self.register_buffer("rotation", rotation)
+        self.register_buffer("last_bias", last_bias)  # the encoder's, added after the max-pool
 
-    def forward(self, points, goal):
-        return certificate_values(self.model, points, goal, self.motions)
+    def forward(self, z3, points, goal):
+        n, f = z3.shape[0], self.origins.shape[0]
+        code = z3.amax(1).view(n * f, -1) + self.last_bias
+        raw = self.model.cbf_head(code).view(n, f)
+        nearest = torch.cdist(points, self.origins[None], compute_mode="donot_use_mm_for_euclid_dist").amin(1)
+        # the goal seen from every frame, with inverse_transform's arithmetic
+        seen = ((goal[:, None, :] - self.origins)[:, :, None, :] * self.rotation).sum(-1)
+        return torch.stack([self.model.h_residual(raw) - nearest + self.model.collision_margin, self.model.V(seen)])
 
 
 class CandidateEvaluator:
-    """`certificate_values` compiled for one model and one candidate set: what a control loop calls.
+    """`certificate_values` for one model and one candidate set, fast at batch one: what a control loop calls.
 
-    The torch code is traced and frozen, which constant-folds the lookahead into the encoder's first
-    layer and removes per-op Python overhead (≈ 2× faster for one robot). Same function, same
-    numbers. It re-compiles by itself if the model's weights change (e.g. during training).
+    The same function, computed in fewer passes (docs/performance.md has the measurements):
+    - the lookahead and the first layer's bias fold into one (R, 3) × (3, F·H) product of the points
+      in homogeneous coordinates, for all F = K + 1 frames (the current scan is frame 0);
+    - the encoder's three layers write into buffers kept between calls (`addmm(out=)`, ReLU in place):
+      no allocation and no separate bias or copy pass over the (R·F, H) activations;
+    - the encoder's last bias is added after the max-pool: max(x + b) = max(x) + b, also in floating
+      point, because rounding is monotone;
+    - the pooling, `model.cbf_head`, `model.h_residual` and `model.V` run as they are, in one
+      TorchScript trace (`_Tail`), so whatever the model's bounds do, this does.
+    The derived weights and the trace are rebuilt when the model's parameters change (training calls
+    this as it learns) or its bounds do. `model` must be a `Certificates`.
+
+    It runs on one thread whatever `torch.get_num_threads()` says (restored after): its many small
+    passes lose more to OpenMP's barriers than two threads gain, and on a loaded machine far more
+    (a 500-robot call: 0.22 s on one thread, 1.0–6.0 s on two; docs/performance.md).
     """
 
     def __init__(self, model, motions: torch.Tensor):
@@ -68,26 +94,73 @@ class CandidateEvaluator:
         torch.set_flush_denormal(True)
         self.model = model
         self.motions = motions
+        self._frames = torch.cat([torch.zeros(1, 3, dtype=torch.float32), motions.float()])
         self._params = list(model.parameters())  # walking the module tree each call costs ~40 µs
-        self._fn = None
         self._version = None
+        self._buffers: dict[tuple[int, int], tuple[torch.Tensor, ...]] = {}
 
     def _weights_version(self) -> tuple:
-        return tuple(p._version for p in self._params)
+        return [p._version for p in self._params], self.model.bounds, self.model.collision_margin
+
+    def _derive(self) -> None:
+        """Weights in the layout the passes use, and the traced tail, from the model as it is now."""
+        model = self.model
+        if not isinstance(model, Certificates):
+            raise TypeError(f"CandidateEvaluator needs a Certificates model, got {type(model).__name__}")
+        first, second, third = model.encoder[0], model.encoder[2], model.encoder[4]
+        w, b, frames = first.weight, first.bias, self._frames  # the fold of Certificates.h_after
+        c, s = torch.cos(frames[:, 2:3]), torch.sin(frames[:, 2:3])
+        ax, ay = w[:, 0] * c - w[:, 1] * s, w[:, 0] * s + w[:, 1] * c
+        bias = b - frames[:, 0:1] * ax - frames[:, 1:2] * ay
+        self._hidden = w.shape[0]
+        self._first = torch.stack([ax, ay, bias]).reshape(3, -1).contiguous()  # (3, F·H)
+        self._second = (second.weight.t().contiguous(), second.bias.clone())
+        self._third = third.weight.t().contiguous()
+        c, s = c[:, 0], s[:, 0]
+        rotation = torch.stack([torch.stack([c, s], -1), torch.stack([-s, c], -1)], -2)  # (F, 2, 2): R(−θ)
+        tail = _Tail(model, frames[:, :2].contiguous(), rotation, third.bias.clone())
+        training = model.training
+        with warnings.catch_warnings():  # TorchScript is deprecated but is the compile-free option
+            warnings.simplefilter("ignore", DeprecationWarning)
+            example = (torch.zeros(1, 3, len(frames) * self._hidden), torch.ones(1, 3, 2), torch.ones(1, 2))
+            self._tail = torch.jit.freeze(torch.jit.trace(tail.eval(), example, check_trace=False))
+        model.train(training)  # eval() above is only what freezing asks for
+        self._buffers.clear()
+        self._version = self._weights_version()
+
+    def _buffers_for(self, n: int, r: int) -> tuple[torch.Tensor, ...]:
+        key = (n, r)
+        if key not in self._buffers:
+            f, hid = len(self._frames), self._hidden
+            homogeneous = torch.ones(n * r, 3)  # column 2 stays 1: it multiplies the folded bias
+            self._buffers[key] = (homogeneous, torch.empty(n * r, f * hid), torch.empty(n * r * f, hid))
+        return self._buffers[key]
+
+    def _encoder(self, points: torch.Tensor) -> torch.Tensor:
+        """The encoder's last layer before its bias, (B, R, F·H), for points (B, R, 2)."""
+        n, r, f, hid = points.shape[0], points.shape[1], len(self._frames), self._hidden
+        homogeneous, z1, z2 = self._buffers_for(n, r)
+        homogeneous[:, :2].copy_(points.reshape(-1, 2))
+        torch.mm(homogeneous, self._first, out=z1).relu_()  # (B·R, F·H): rows (robot, point), columns (frame, unit)
+        torch.addmm(self._second[1], z1.view(-1, hid), self._second[0], out=z2).relu_()
+        return torch.mm(z2, self._third, out=z1.view(-1, hid)).view(n, r, f * hid)
 
     def __call__(self, points: np.ndarray, goal: np.ndarray) -> CandidateValues:
+        goal = np.asarray(goal, dtype=np.float64)
         p = torch.as_tensor(np.asarray(points), dtype=torch.float32)
-        g = torch.as_tensor(np.asarray(goal), dtype=torch.float32)
-        with torch.inference_mode():
-            if self._fn is None or self._version != self._weights_version():
-                self._version = self._weights_version()
-                with warnings.catch_warnings():  # TorchScript is deprecated but is the compile-free option
-                    warnings.simplefilter("ignore", DeprecationWarning)
-                    traced = torch.jit.trace(_Values(self.model, self.motions).eval(), (p[:1], g[:1]), check_trace=False)
-                    self._fn = torch.jit.freeze(traced)
-            parts = [self._fn(p[i:i + CHUNK], g[i:i + CHUNK]) for i in range(0, len(p), CHUNK)]
-        h, v, hn, vn = (torch.cat(x).numpy().astype(np.float64) for x in zip(*parts))
-        return CandidateValues(h, v, hn, vn, np.linalg.norm(np.asarray(goal, dtype=np.float64), axis=-1))
+        g = torch.as_tensor(goal, dtype=torch.float32)
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)  # see the class doc
+        try:
+            with torch.inference_mode():
+                if self._version != self._weights_version():
+                    self._derive()
+                parts = [self._tail(self._encoder(p[i:i + CHUNK]), p[i:i + CHUNK], g[i:i + CHUNK])
+                         for i in range(0, len(p), CHUNK)]  # each (2, chunk, F): h and V
+        finally:
+            torch.set_num_threads(threads)
+        h, v = (parts[0] if len(parts) == 1 else torch.cat(parts, 1)).numpy().astype(np.float64)
+        return CandidateValues(h[:, 0], v[:, 0], h[:, 1:], v[:, 1:], np.sqrt((goal * goal).sum(-1)))
 
 
 def evaluate_candidates(model, points: np.ndarray, goal: np.ndarray, motions: torch.Tensor) -> CandidateValues:

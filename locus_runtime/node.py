@@ -81,6 +81,7 @@ class NodeSpec:
     required: bool = True  # the fault monitor raises a fault (and e-stop) when it vanishes
     params: dict[str, Any] = field(default_factory=dict)
     host: str = ""  # which of the graph's `hosts` runs it ('' when the graph has no hosts)
+    process: str = ""  # nodes naming the same process run in one OS process (nodes.container); '' its own
 
 
 @dataclass(frozen=True)
@@ -106,6 +107,7 @@ class GraphConfig:
         if not self.nodes:
             raise ConfigError("nodes: a graph needs at least one node")
         self._check_hosts()
+        self._check_processes()
 
     def _check_hosts(self) -> None:
         routers = [h for h, spec in self.hosts.items() if spec.router]
@@ -124,6 +126,28 @@ class GraphConfig:
             raise ConfigError(f"nodes.motor_bridge.host: the sim backend drives sim_world over a local socket "
                               f"(the simulated motor cable), so both run on one host; sim_world is on "
                               f"{world.host!r}, motor_bridge on {bridge.host!r}")
+
+    def _check_processes(self) -> None:
+        """Composed nodes (`process: <name>`) share a host, and a process name is not a node's."""
+        hosts: dict[str, str] = {}
+        for name, spec in self.nodes.items():
+            if not spec.process:
+                continue
+            key = f"nodes.{name}.process"
+            if not spec.process.replace("_", "").replace("-", "").isalnum():
+                raise ConfigError(f"{key}: must be a plain name, got {spec.process!r}")
+            if spec.process in self.nodes or spec.process in ("router", "recorder"):
+                raise ConfigError(f"{key}: {spec.process!r} is already the name of a node or of the router/recorder")
+            if hosts.setdefault(spec.process, spec.host) != spec.host:
+                raise ConfigError(f"{key}: the nodes of process {spec.process!r} run on one host; "
+                                  f"{name} is on {spec.host!r}, others on {hosts[spec.process]!r}")
+
+    def processes_on(self, host: str | None) -> dict[str, list[str]]:
+        """OS process name → the nodes it runs, for `host` (None: every node): one per node unless composed."""
+        out: dict[str, list[str]] = {}
+        for name in self.nodes_on(host):
+            out.setdefault(self.nodes[name].process or name, []).append(name)
+        return out
 
     def module_of(self, name: str) -> str:
         return self.nodes[name].module or f"nodes.{name}"
@@ -367,7 +391,9 @@ class Node:
         a node whose rate is not a parameter sets `rate_hz` on its class instead."""
         return getattr(self.params, "rate_hz", 0.0)
 
-    def __init__(self, graph: GraphConfig, name: str, endpoint: str | None = None):
+    def __init__(self, graph: GraphConfig, name: str, endpoint: str | None = None, bus: Bus | None = None):
+        """`bus`: a session shared with the other nodes of a composed process (nodes.container), which
+        then owns it, handles the signals and closes it; None: this node opens and closes its own."""
         from locus_runtime.profiles import load_profile  # noqa: PLC0415
 
         self.graph = graph
@@ -384,7 +410,8 @@ class Node:
         self.reporting = True  # until the session closes
         self.lock = threading.RLock()  # held by every handler and tick: nodes are single-threaded in effect
         endpoint = endpoint or graph.endpoint_for(graph.nodes[name].host or None)
-        self.bus = Bus(graph.robot, endpoint, config_file=graph.bus.client_config)
+        self.owns_bus = bus is None
+        self.bus = Bus(graph.robot, endpoint, config_file=graph.bus.client_config) if bus is None else bus
         self.clock = Clock(self.bus, graph.use_sim_time)
         self.pub_diagnostics = self.bus.publisher("diagnostics")
 
@@ -502,8 +529,9 @@ class Node:
         """Last words (e.g. a zero command) before the session closes."""
 
     def run(self) -> int:
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, lambda *_: self.stop_event.set())
+        if self.owns_bus:  # a composed node runs on a thread: its container takes the signals
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                signal.signal(sig, lambda *_: self.stop_event.set())
         try:
             self.setup()
             self.bus.declare_node(self.name)
@@ -523,7 +551,8 @@ class Node:
             finally:
                 with self.report_lock:
                     self.reporting = False
-                self.bus.close()
+                if self.owns_bus:
+                    self.bus.close()
                 self.log("shutdown", counters=self.counters.snapshot(),
                          sent={t: p.sent for t, p in self.publishers.items()}, session_closed=self.bus.closed)
 

@@ -39,6 +39,11 @@ class LidarConfig:
             if not 0 <= getattr(self, name) <= 1:
                 raise ConfigError(f"{name}: must be a probability in [0, 1]")
 
+    def blind_distance(self) -> float:
+        """Distance from the base centre within which the lidar may miss an obstacle: its minimum range
+        plus its offset (LDS-01: 0.12 m + 0.032 m); 0 for an ideal lidar (range_min 0)."""
+        return self.range_min + math.hypot(self.mount[0], self.mount[1]) if self.range_min > 0 else 0.0
+
     def angles(self) -> np.ndarray:
         """Ray bearings in the lidar frame (CCW from +x), evenly spaced, no duplicated ray."""
         fov = math.radians(self.fov_deg)
@@ -97,6 +102,8 @@ class ControllerConfig:
     # behaviour while staying random, as the liveness argument (paper Lemma 2) needs.
     explore_temperature: float = 1.0
     leak: float = 0.001  # [x]_+ = max(x, leak * x)
+    # k in the CLF prior ρ² + ½(1 − cos φ)(1 + k·ρ²) of checkpoints trained for this profile (0: the paper's)
+    clf_heading_gain: float = 0.0
     # The controller stops once ρ < stop_fraction · goal_tolerance. ρ comes from odometry, which can be
     # centimetres off the ground truth that judges arrival: stopping right at the tolerance could
     # leave the robot just outside it for good.

@@ -106,7 +106,7 @@ class StaleScans:
 
     A stale certificate (slow lidar) was computed on its scan re-expressed in the frame of a later
     `goal_relative` sample, with odometry (`stale_scan.reuse_scan`). The recording holds both: the
-    goal sample is the one whose bearing the certificate carries, and the poses come from the whole
+    goal sample is the latest one whose bearing and range the certificate carries, and the poses come from the whole
     recorded `odom`, interpolated exactly as the evaluator's pose history does.
     """
 
@@ -122,7 +122,8 @@ class StaleScans:
         end = _latest_before(self.times, t_ns)
         for k in range(end if end is not None else -1, -1, -1):
             msg = self.goals[k][1]
-            if msg.bearing == cert.goal_bearing:
+            # bearing alone is ambiguous (driving straight at the goal, every sample has bearing 0): range too
+            if msg.bearing == cert.goal_bearing and abs(math.hypot(msg.x, msg.y) - cert.goal_range) <= 1e-9:
                 a = self.history.at(scan_pose_time(messages.stamp_seconds(scan.header.stamp), scan.time_increment,
                                                    len(scan.ranges)))
                 b = self.history.at(messages.stamp_seconds(msg.header.stamp))

@@ -146,8 +146,8 @@ def calibration(model, profile: RobotProfile, samples: int = 20_000, seed: int =
         with torch.inference_mode():
             h[sl] = model.h(torch.as_tensor(points, dtype=torch.float32)).numpy()
         prior[sl] = profile.collision_margin - np.linalg.norm(points, axis=-1).min(-1)
-    d_c = profile.collision_margin
-    far, near = clearance >= 2 * d_c, clearance < d_c
+    d_c, blind = profile.collision_margin, profile.lidar.blind_distance()
+    far, near = clearance >= 2 * d_c, (clearance < d_c) & (clearance >= blind)
 
     def rates(values: np.ndarray) -> dict:
         return {"false_unsafe": float((values[far] > 0).mean()) if far.any() else None,
@@ -156,9 +156,22 @@ def calibration(model, profile: RobotProfile, samples: int = 20_000, seed: int =
     return {"worlds": suite or "random (the profile's generator)", "samples": int(len(poses)),
             "environments": int(n_env), "seed": int(seed + 1),
             "states_far": int(far.sum()), "states_near": int(near.sum()),
+            "states_blind": int((clearance < blind).sum()),
             "definition": f"false_unsafe: h > 0 where clearance >= 2 d_c = {2 * d_c:g} m; false_safe: h <= 0 where "
-                          f"clearance < d_c = {d_c:g} m; poses uniform over free space (clearance > 0)",
+                          f"{blind:g} m <= clearance < d_c = {d_c:g} m (nearer than {blind:g} m the lidar is blind: "
+                          "its minimum range plus its offset); poses uniform over free space (clearance > 0)",
             "learned": rates(h), "prior": rates(prior)}
+
+
+def far_goal_ratio(model, rho: float = 20.0, bearings: int = 360) -> dict:
+    """V against its prior ρ² + ½(1 − cos φ)(1 + kρ²) (k: the checkpoint's heading gain, 0 for the paper's
+    prior) for goals ρ away, all around: min and max of the ratio."""
+    phi = torch.linspace(-np.pi, np.pi, bearings, dtype=torch.float32)
+    goal = rho * torch.stack([torch.cos(phi), torch.sin(phi)], -1)
+    gain = 0.0 if model.bounds is None else model.bounds.heading_gain
+    with torch.inference_mode():
+        ratio = (model.V(goal) / (rho**2 + 0.5 * (1 - torch.cos(phi)) * (1 + gain * rho**2))).numpy()
+    return {"rho": float(rho), "heading_gain": float(gain), "min": float(ratio.min()), "max": float(ratio.max())}
 
 
 def _state_candidate_values(model, poses, goal_world, motions, goal) -> CandidateValues:

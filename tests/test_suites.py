@@ -52,8 +52,8 @@ def test_calibration_counts_misjudged_scans_and_the_prior_never_calls_a_clear_sc
         assert all(0.0 <= r <= 1.0 for r in out[name].values())
     # min|o| >= clearance - |mount offset|, so a scan with clearance >= 2 d_c never has h_prior > 0
     assert out["prior"]["false_unsafe"] == 0.0
-    # 32 rays miss thin edges near the robot: the prior calls some too-close states safe
-    assert out["prior"]["false_safe"] > 0.0
+    # nearer than range_min + mount offset (0.152 m) the LDS-01 may see nothing: those states are counted, not judged
+    assert out["states_blind"] > 0 and "blind" in out["definition"]
     assert out["learned"] == pytest.approx(out["prior"], abs=0.02)  # an untrained net is (almost) its prior
 
 

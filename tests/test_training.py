@@ -14,18 +14,18 @@ from locus_runtime.certificates import (Certificates, CheckpointMismatch, StateC
 from locus_runtime.controller import HybridController
 from locus_runtime.lookahead import CandidateValues, candidate_motions, certificate_values
 from locus_runtime.profiles import load_profile
-from locus_runtime.training import (GoToGoal, TrainConfig, goal_cost,
-                                    observation_values, observe_states, train, training_scenario, uniform_poses)
+from locus_runtime.training import (GoToGoal, TrainConfig, TrainingSet, descent_reach, goal_cost,
+                                    loss_terms, observation_values, train)
 from locus_runtime.world import Worlds
 
 torch.set_num_threads(1)
 PAPER = load_profile("paper")
-TINY = TrainConfig(epochs=3, samples=300, refresh_every=2, refresh_samples=100, batch_size=32)
+TINY = TrainConfig(epochs=3, samples=300, refresh_every=2, refresh_samples=100, batch_size=32, worlds="paper")
 
 
-def _samples(n=40, seed=0):
-    scenario = training_scenario(PAPER)
-    return scenario, observe_states(Worlds([scenario]), uniform_poses(PAPER, n, np.random.default_rng(seed)), PAPER)
+def _samples(n=40, seed=0, worlds="paper"):
+    training_set = TrainingSet(PAPER, TrainConfig(worlds=worlds, n_worlds=8))
+    return training_set, training_set.uniform_samples(n, np.random.default_rng(seed))
 
 
 def test_goal_cost_matches_the_controller():
@@ -59,30 +59,84 @@ def test_per_sample_candidates_match_the_full_grid_lookahead():
 
 
 def test_labels_come_from_true_clearance_and_rollouts_stay_in_the_room():
-    scenario, data = _samples(500)
+    training_set, data = _samples(500)
     inside = data.clearance < 0
     assert inside.any() and (data.clearance >= PAPER.safe_distance).any()
     # a robot inside an obstacle sees every lidar point at its own position
     assert np.allclose(data.points[inside], 0.0)
-    from locus_runtime.training import rollout_poses
-    poses = rollout_poses(GoToGoal(PAPER), scenario, PAPER, 8, np.random.default_rng(0), 2.0)
+    poses, env, goals = training_set.rollout_poses(GoToGoal(PAPER), 8, np.random.default_rng(0), 2.0)
     assert len(poses) > 8 and (np.abs(poses[:, :2]) <= PAPER.world.room_half + 1e-6).all()
+    assert (env == 0).all() and np.allclose(goals, PAPER.world.goal)
+
+
+def test_mixed_samples_have_far_goals_realistic_scans_and_true_labels():
+    training_set, data = _samples(600, worlds="mixed")
+    rho = np.linalg.norm(data.goals, axis=1)
+    assert rho.max() > 10 and rho.min() < 1 and rho.max() <= 20
+    # realistic scans: some rays dropped (saturated at max range) where a clean scan would see a wall
+    clean = TrainingSet(PAPER, TrainConfig(worlds="mixed", n_worlds=8, realism=0.0))
+    rng = np.random.default_rng(1)
+    poses, env = clean.uniform_poses(400, rng)
+    goals = clean.random_goals(400, rng)
+    seen_clean = clean.observe(poses, env, goals, rng).points
+    seen_real = training_set.observe(poses, env, goals, np.random.default_rng(1)).points
+    differs = np.abs(seen_clean - seen_real).max(axis=(1, 2)) > 1e-6
+    assert 0.2 < differs.mean() < 0.8  # about the `realism` share (0.5)
+
+
+def test_rollouts_in_mixed_worlds_carry_their_own_goals():
+    training_set, _ = _samples(1, worlds="mixed")
+    poses, env, goals = training_set.rollout_poses(GoToGoal(PAPER), 12, np.random.default_rng(2), 1.0)
+    assert len(poses) == len(env) == len(goals) > 12
+    clear = training_set.worlds.clearance(goals[:, None], env=env)[:, 0]
+    assert (clear >= PAPER.world.goal_clearance - 1e-9).mean() > 0.9
+
+
+def test_unsafe_labels_skip_states_the_lidar_cannot_see():
+    burger = load_profile("turtlebot3_burger")
+    blind = burger.lidar.blind_distance()
+    assert blind == pytest.approx(0.12 + 0.032) and blind < burger.collision_margin
+    assert PAPER.lidar.blind_distance() == 0.0
+    h = torch.tensor([-1.0, -1.0])  # both called safe
+    clearance = torch.tensor([0.05, 0.18])  # both unsafe; the first is closer than the LDS-01 sees
+    terms = loss_terms(TrainConfig(), burger, h, torch.ones(2), h[:, None], torch.ones(2, 1), torch.ones(1), clearance,
+                       torch.ones(2))
+    assert terms["unsafe_acc"] == 0.0 and float(terms["unsafe"]) == pytest.approx(100 * 1.01)  # only the second
+
+
+def test_descent_is_asked_only_where_a_clf_can_descend():
+    import dataclasses  # noqa: PLC0415
+
+    shipped = load_profile("turtlebot3_burger")
+    assert descent_reach(shipped, 20.0) == 20.0  # its α_V is chosen so that 20 m goals can descend
+    burger = dataclasses.replace(shipped, controller=dataclasses.replace(shipped.controller, alpha_v=0.995))
+    reach = descent_reach(burger, 20.0)
+    assert reach < 5.0
+    assert reach == pytest.approx(burger.v_max * burger.control_dt / (1 - burger.controller.alpha_v))
+    assert descent_reach(PAPER, 20.0) == pytest.approx(20.0)
+    h = torch.tensor([-1.0, -1.0])
+    V = torch.tensor([1.0, 1.0])
+    V_next = torch.tensor([[5.0], [5.0]])  # no descent anywhere
+    terms = loss_terms(TrainConfig(), burger, h, V, h[:, None], V_next, torch.zeros(1), torch.ones(2),
+                       torch.tensor([1.0, reach + 1.0]))
+    assert terms["descent_ok"] == 0.0 and float(terms["descent"]) == pytest.approx(0.1 + 5 - burger.controller.alpha_v
+                                                                                + 1e3 * 0.001 * (-1 + 0.7), rel=1e-4)
 
 
 def test_training_reduces_the_loss_from_a_bad_start():
     bad = Certificates(PAPER.collision_margin)
-    with torch.no_grad():
-        bad.cbf_head[-1].bias.fill_(2.0)  # h > 0 (unsafe) almost everywhere: large safe-set loss
+    with torch.no_grad():  # h pushed toward its lower bound (−0.05): states just inside d_c are called safe
+        bad.cbf_head[-1].bias.fill_(-0.04)
     result = train(PAPER, TINY, init=bad)
     first, last = result.history[0], result.history[-1]
     assert len(result.history) == TINY.epochs
     assert last["train_loss"] < 0.5 * first["train_loss"]
-    assert last["val_safe_acc"] > first["val_safe_acc"] or last["val_safe_acc"] == 1.0
+    assert last["train_unsafe"] < 0.5 * first["train_unsafe"]
     assert result.metrics["train_samples"] + result.metrics["val_samples"] > TINY.samples  # refreshed
 
 
 def test_checkpoint_round_trip_and_mismatch(tmp_path):
-    result = train(PAPER, TrainConfig(epochs=1, samples=100, batch_size=32))
+    result = train(PAPER, TrainConfig(epochs=1, samples=100, batch_size=32, n_worlds=4))
     path = tmp_path / "locus.pt"
     save_checkpoint(path, result.model, metadata_for(PAPER, command="test", seed=0, kind="locus"))
     loaded, meta = load_checkpoint(path, PAPER)
@@ -95,7 +149,8 @@ def test_checkpoint_round_trip_and_mismatch(tmp_path):
 
 
 def test_state_cbf_trains_and_drives():
-    result = train(PAPER, TrainConfig(kind="state_cbf", epochs=2, samples=200, refresh_every=1, refresh_samples=50))
+    result = train(PAPER, TrainConfig(kind="state_cbf", worlds="paper", epochs=2, samples=200, refresh_every=1,
+                                      refresh_samples=50))
     assert isinstance(result.model, StateCertificates)
     from locus_runtime.evaluation import run_episodes
     from locus_runtime.world import paper_scenarios
@@ -130,10 +185,90 @@ def test_train_prints_plain_progress_lines_to_a_log(tmp_path):
     assert "train paper/locus: epoch 1/2 loss" in proc.stderr and "epoch 2/2" in proc.stderr, proc.stderr[-2000:]
 
 
-@pytest.mark.parametrize("profile,kind", [("paper", "locus"), ("turtlebot3_burger", "locus"), ("paper", "state_cbf")])
+@pytest.mark.parametrize("profile,kind", [("paper", "locus"), ("turtlebot3_burger", "locus"),
+                                          ("turtlebot3_waffle_pi", "locus"), ("paper", "state_cbf")])
 def test_shipped_checkpoints_load_for_their_profiles(profile, kind):
     path = default_checkpoint(profile, kind)
     model, meta = load_checkpoint(path, load_profile(profile))
     assert meta["kind"] == kind and meta["command"].startswith(f"locus train --profile {profile}")
     assert isinstance(model, StateCertificates if kind == "state_cbf" else Certificates)
+    if kind == "locus":  # trained in the random worlds, bounded
+        assert meta["worlds"] == "mixed" and model.bounds is not None and "--worlds mixed" in meta["command"]
     assert (path.parent / f"{kind}_metrics.json").is_file()
+
+
+def _wild(model):
+    """Large random weights everywhere: whatever training might leave in the residual networks."""
+    with torch.no_grad():
+        for p in model.parameters():
+            p.normal_(0.0, 3.0)
+    return model
+
+
+@pytest.mark.parametrize("profile_name", ["paper", "turtlebot3_burger", "turtlebot3_waffle_pi"])
+def test_bounded_h_never_calls_a_clear_scan_unsafe_nor_a_blocked_one_safe(profile_name):
+    from locus_runtime.certificates import Bounds  # noqa: PLC0415
+
+    profile = load_profile(profile_name)
+    bounds = Bounds.for_profile(profile, 20.0)
+    d_c = profile.collision_margin
+    assert bounds.h_above <= min(d_c, profile.safe_distance - d_c)
+    rng = np.random.default_rng(0)
+    for seed in range(5):
+        torch.manual_seed(seed)
+        model = _wild(Certificates(d_c, bounds=bounds))
+        bearings = rng.uniform(-np.pi, np.pi, (256, 32))
+        far = d_c + bounds.h_above + 1e-3 + rng.exponential(1.0, (256, 32))  # every return beyond d_c + bound
+        near = far.copy()
+        near[:, 0] = rng.uniform(0, d_c - bounds.h_below - 1e-3, 256)  # one return inside d_c − bound
+        with torch.no_grad():
+            h_far = model.h(torch.as_tensor(np.stack([far * np.cos(bearings), far * np.sin(bearings)], -1)).float())
+            h_near = model.h(torch.as_tensor(np.stack([near * np.cos(bearings), near * np.sin(bearings)], -1)).float())
+        assert (h_far < 0).all() and (h_near > 0).all()
+
+
+def test_bounded_v_grows_like_its_prior_for_far_goals():
+    from locus_runtime.certificates import Bounds  # noqa: PLC0415
+
+    bounds = Bounds.for_profile(load_profile("turtlebot3_burger"), 4.2)
+    torch.manual_seed(0)
+    model = _wild(Certificates(0.2, bounds=bounds))
+    bearing = torch.linspace(-np.pi, np.pi, 73)
+    for rho in (4.2, 10.0, 20.0, 100.0):
+        goal = rho * torch.stack([torch.cos(bearing), torch.sin(bearing)], -1)
+        with torch.no_grad():
+            V = model.V(goal)
+        prior = rho**2 + 0.5 * (1 - torch.cos(bearing)) * (1 + bounds.heading_gain * rho**2)
+        assert (V >= prior - 1e-4).all() and (V <= 2 * prior).all()
+    # far beyond the reach V_ω sees the same range: its term stops changing
+    extra = []
+    for rho in (50.0, 500.0):
+        goal = rho * torch.stack([torch.cos(bearing), torch.sin(bearing)], -1)
+        with torch.no_grad():
+            extra.append(model.V(goal) - rho**2 - 0.5 * (1 - torch.cos(bearing)) * (1 + bounds.heading_gain * rho**2))
+    torch.testing.assert_close(extra[0], extra[1], atol=30.0, rtol=1e-3)  # float32 V ≈ 6e10 at 500 m: compare ≪ ½·28²
+
+
+def test_bounded_checkpoint_round_trips_its_bounds(tmp_path):
+    from locus_runtime.certificates import Bounds  # noqa: PLC0415
+
+    bounds = Bounds(0.05, 0.15, 4.2, 5.9)
+    model = with_random_residuals(Certificates(0.2, bounds=bounds))
+    burger = load_profile("turtlebot3_burger")
+    save_checkpoint(tmp_path / "b.pt", model, metadata_for(burger, command="t", seed=0, kind="locus"))
+    loaded, meta = load_checkpoint(tmp_path / "b.pt", burger)
+    assert loaded.bounds == bounds and meta["certificate"]["h_above"] == 0.15
+    goal = torch.tensor([[20.0, 1.0], [0.1, 0.0]])
+    torch.testing.assert_close(loaded.V(goal), model.V(goal))
+    with pytest.raises(Exception, match="h_above"):
+        Bounds(0.05, -1.0, 4.2, 5.9)
+
+
+def test_v_stays_at_its_prior_unless_asked_to_learn_it():
+    goal = torch.tensor([[1.0, 0.5], [-3.0, 0.2], [15.0, -4.0]])
+    prior = goal.norm(dim=1) ** 2 + 0.5 * (1 - goal[:, 0] / goal.norm(dim=1))
+    fixed = train(PAPER, TrainConfig(epochs=2, samples=200, batch_size=32, n_worlds=4)).model
+    learned = train(PAPER, TrainConfig(epochs=2, samples=200, batch_size=32, n_worlds=4, learn_v=True)).model
+    with torch.no_grad():
+        torch.testing.assert_close(fixed.V(goal), prior)
+        assert not torch.allclose(learned.V(goal), prior, atol=1e-4)

@@ -40,8 +40,11 @@ def _checkpoint(profile, checkpoint, tmp: Path) -> tuple[Path, str]:
     return path, "untrained (no shipped checkpoint yet)"
 
 
+COMPOSED = ("certificate_evaluator", "supervisor", "motor_bridge")  # `compose`: one process, `control`
+
+
 def run(samples: int = 300, rate_hz: float = 10.0, checkpoint=None, warmup: int = 10, profile_name: str = "paper",
-        sink=None, record: str | Path | None = None, view: bool = False) -> dict:
+        sink=None, record: str | Path | None = None, view: bool = False, compose: bool = False) -> dict:
     from locus_runtime import messages as m  # noqa: PLC0415
     from locus_runtime.bus import Bus  # noqa: PLC0415
     from locus_runtime.launcher import Launcher  # noqa: PLC0415
@@ -53,15 +56,18 @@ def run(samples: int = 300, rate_hz: float = 10.0, checkpoint=None, warmup: int 
     profile = load_profile(profile_name)
     tmp = Path(tempfile.mkdtemp(prefix="locus-bench-latency-"))
     ckpt, ckpt_kind = _checkpoint(profile, checkpoint, tmp)
-    graph = graph_from_dict({
-        "robot": "bench", "profile": profile.name, "checkpoint": str(ckpt), "use_sim_time": False,
-        "nodes": {
-            # lidar rate = control rate here: a stale re-evaluation would only be timing jitter
-            "certificate_evaluator": {"params": {"stale_grace_s": 0.05}},
-            "supervisor": {"params": {"certificate_timeout_s": 1.0}},
-            "motor_bridge": {"params": {"cmd_timeout_s": 1.0}},
-            "fault_monitor": {"params": {"topics": {"scan": 1.0, "certificates": 1.0, "cmd_vel": 1.0}}},
-        }})
+    nodes = {
+        # lidar rate = control rate here: a stale re-evaluation would only be timing jitter
+        "certificate_evaluator": {"params": {"stale_grace_s": 0.05}},
+        "supervisor": {"params": {"certificate_timeout_s": 1.0}},
+        "motor_bridge": {"params": {"cmd_timeout_s": 1.0}},
+        "fault_monitor": {"params": {"topics": {"scan": 1.0, "certificates": 1.0, "cmd_vel": 1.0}}},
+    }
+    if compose:
+        for name in COMPOSED:
+            nodes[name]["process"] = "control"
+    graph = graph_from_dict({"robot": "bench", "profile": profile.name, "checkpoint": str(ckpt),
+                             "use_sim_time": False, "nodes": nodes})
     scen = paper_scenarios(32, seed=7, cfg=profile.world)
     worlds = Worlds(scen)
     scans = cast_ranges(worlds, worlds.starts, profile.lidar)
@@ -180,7 +186,10 @@ def run(samples: int = 300, rate_hz: float = 10.0, checkpoint=None, warmup: int 
         "viewer": view,
         "viewer_client_messages": sum(client.counts.values()) if client is not None else None,
         "checkpoint": ckpt_kind,
-        "what": "scan publish → motor_bridge holding the command (evaluator, supervisor, bridge: 3 hops via router)",
+        "composed": compose,
+        "what": "scan publish → motor_bridge holding the command " + (
+            "(evaluator, supervisor, bridge in one process: 1 hop via router, 2 in the session)" if compose
+            else "(evaluator, supervisor, bridge: 3 hops via router)"),
         "all_ms": lat.round(4).tolist(),
     }
     return result

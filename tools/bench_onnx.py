@@ -1,7 +1,7 @@
 """ONNX Runtime against the traced torch evaluator, batch of one, one thread (issue 12's first direction).
 
-Exports `lookahead._Values` (h, V, h', V' of every candidate) for the paper checkpoint, runs both on
-the same 200 observations and prints the largest difference and p50/p99 per call. Needs the `onnx`
+Exports `certificate_values` (h, V, h', V' of every candidate) for the paper checkpoint, runs it and
+today's `CandidateEvaluator` on the same 200 observations and prints the largest difference and p50/p99 per call. Needs the `onnx`
 and `onnxruntime` packages, which the project does not depend on: this only measures.
 
     pip install onnx onnxruntime && python tools/bench_onnx.py
@@ -34,7 +34,7 @@ def main() -> None:
 
     from locus_runtime.certificates import default_checkpoint, load_checkpoint  # noqa: PLC0415
     from locus_runtime.evaluation import sample_observations  # noqa: PLC0415
-    from locus_runtime.lookahead import CandidateEvaluator, _Values, candidate_motions  # noqa: PLC0415
+    from locus_runtime.lookahead import CandidateEvaluator, candidate_motions, certificate_values  # noqa: PLC0415
     from locus_runtime.profiles import load_profile  # noqa: PLC0415
     from locus_runtime.world import Worlds, paper_scenarios  # noqa: PLC0415
 
@@ -47,7 +47,15 @@ def main() -> None:
     inputs = [(o.points.astype(np.float32), o.goal.astype(np.float32)) for o in obs]
 
     path = Path(tempfile.mkdtemp()) / "certificate_values.onnx"
-    torch.onnx.export(_Values(model, motions).eval(), tuple(torch.as_tensor(x) for x in inputs[0]), str(path),
+    class Values(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.model = model
+
+        def forward(self, points, goal):
+            return certificate_values(self.model, points, goal, motions)
+
+    torch.onnx.export(Values().eval(), tuple(torch.as_tensor(x) for x in inputs[0]), str(path),
                       input_names=["points", "goal"], output_names=["h", "V", "h_next", "V_next"],
                       dynamic_axes={"points": {0: "batch"}, "goal": {0: "batch"}}, opset_version=17, dynamo=False)
     options = ort.SessionOptions()
@@ -63,7 +71,7 @@ def main() -> None:
         for a, b in zip((ref.h, ref.V, ref.h_next, ref.V_next), out):
             worst = max(worst, float((np.abs(a - b) / np.maximum(1.0, np.abs(a))).max()))
     print(f"largest difference (relative where |x| > 1): {worst:.2e}")
-    for name, fn in (("torch (traced, frozen)", evaluator), ("onnxruntime", run_onnx)):
+    for name, fn in (("CandidateEvaluator", evaluator), ("onnxruntime", run_onnx)):
         p50, p99 = percentiles(fn, inputs)
         print(f"{name:24s} p50 {p50:.3f} ms  p99 {p99:.3f} ms")
 

@@ -38,10 +38,17 @@ controller:
   n_omega: 8
   v_offset: 0.0
   alpha_h: 0.3
-  alpha_v: 0.995
+  # V' <= alpha_v V must stay feasible for goals 20 m away: one step at full speed s = v_max dt shrinks
+  # rho^2 by ~2 rho s, which beats (1 - alpha_v) rho^2 only for rho < 2 s / (1 - alpha_v): 8.4 m at 0.995
+  # (the robot then explores toward any farther goal), 42 m at 0.999.
+  alpha_v: 0.999
   eps_h: 0.15
   goal_lambdas: [0.01, 1.0, 1000.0]
   clf_term: linear
+  # Heading term of the CLF prior grows with range, 1/2 (1 - cos phi)(1 + rho^2): facing away from a goal
+  # 15 m off, the paper's 1/2 (1 - cos phi) made turning toward it no progress. Measured on 20 open worlds
+  # with goals 8-18 m away (120 s): 60 % reached, 59 % of the time exploring; with this term 100 %, 4.5 %.
+  clf_heading_gain: 1.0
   explore_lambdas: [1000.0, 1000.0, -0.1]
   explore_turn_penalty: 10.0
   explore_turn_bias: 0.0

@@ -314,11 +314,13 @@ def bench_latency(
     record: Optional[Path] = typer.Option(None, help="run the graph with its recorder writing this MCAP file"),
     view: bool = typer.Option(False, "--view", help="with `locus view` bridging the graph and a Foxglove client "
                               "subscribed to every channel (needs the `websockets` package, dev extra)"),
+    compose: bool = typer.Option(False, "--compose", help="evaluator, supervisor and motor bridge in one process "
+                                 "(`process: control`, docs/runtime.md)"),
 ):
     """Scan published → motor bridge holding the resulting command, across the real processes."""
     from tools.bench_latency import run  # noqa: PLC0415
 
-    result = run(samples=samples, rate_hz=rate, checkpoint=checkpoint, record=record, view=view)
+    result = run(samples=samples, rate_hz=rate, checkpoint=checkpoint, record=record, view=view, compose=compose)
     print(json.dumps({k: v for k, v in result.items() if k != "all_ms"}, indent=2))
     if json_path:
         json_path.parent.mkdir(parents=True, exist_ok=True)

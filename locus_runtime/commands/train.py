@@ -24,7 +24,7 @@ def plot_losses(history: list[dict], path: Path, title: str) -> None:
     floor = 1e-6  # a term that is exactly 0 would vanish from a log plot
     for key, label in (("train_loss", "train"), ("val_loss", "validation")):
         ax_total.plot(epochs, [max(row[key], floor) for row in history], label=label)
-    for term in ("safe", "unsafe", "descent", "l2"):
+    for term in ("safe", "unsafe", "descent", "clf", "residual", "l2"):
         ax_terms.plot(epochs, [max(row[f"train_{term}"], floor) for row in history], label=term)
     for ax, name in ((ax_total, "loss L"), (ax_terms, "train loss terms")):
         ax.set_yscale("log")
@@ -46,10 +46,15 @@ def train(
     samples: int = typer.Option(10_000, min=10, help="initial dataset size (10 % validation)"),
     seed: int = typer.Option(0, help="seed of sampling, rollouts and weight initialisation"),
     kind: str = typer.Option("locus", help="locus (observation-space oCBF/oCLF) or state_cbf (baseline)"),
-    env_seed: int = typer.Option(None, help="seed of the training environment (default: the fixed one)"),
+    env_seed: int = typer.Option(None, help="seed of the training worlds (default: the fixed one)"),
+    worlds: str = typer.Option(None, help="mixed (many random rooms, floor plans and open spaces; the default for "
+                               "locus) or paper (the paper's one room; the only choice for state_cbf)"),
+    n_worlds: int = typer.Option(256, min=1, help="training worlds with --worlds mixed"),
+    learn_v: bool = typer.Option(False, help="learn V's residual V_ω too (default: V stays at its prior ρ² + "
+                                 "½(1 − cos φ), which reached more goals in our measurements)"),
     threads: int = typer.Option(1, min=1, help="torch CPU threads"),
 ) -> None:
-    """Train certificates in one static environment (paper §V) and write checkpoint, metrics and loss plot."""
+    """Train certificates in random training worlds (or the paper's one room) and write checkpoint, metrics and loss plot."""
     import torch  # noqa: PLC0415
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn  # noqa: PLC0415
 
@@ -62,9 +67,15 @@ def train(
     torch.set_num_threads(threads)
     robot = load_profile(profile)
     env_seed = TRAIN_ENV_SEED if env_seed is None else env_seed
-    cfg = TrainConfig(kind=kind, epochs=epochs, samples=samples, seed=seed, env_seed=env_seed)
+    worlds = worlds or ("paper" if kind == "state_cbf" else "mixed")
+    if worlds not in ("mixed", "paper"):
+        raise typer.BadParameter(f"--worlds must be mixed or paper, got {worlds!r}")
+    cfg = TrainConfig(kind=kind, worlds=worlds, n_worlds=n_worlds, epochs=epochs, samples=samples, seed=seed,
+                      env_seed=env_seed, learn_v=learn_v)
     command = shlex.join(["locus", "train", "--profile", profile, "--out", str(out), "--epochs", str(epochs),
-                          "--samples", str(samples), "--seed", str(seed), "--kind", kind]
+                          "--samples", str(samples), "--seed", str(seed), "--kind", kind, "--worlds", worlds]
+                         + (["--n-worlds", str(n_worlds)] if worlds == "mixed" else [])
+                         + (["--learn-v"] if learn_v else [])
                          + (["--env-seed", str(env_seed)] if env_seed != TRAIN_ENV_SEED else []))
 
     columns = (TextColumn("[bold]train {task.fields[what]}"), BarColumn(), TextColumn("epoch {task.completed}/{task.total}"),
@@ -86,6 +97,7 @@ def train(
 
     out.mkdir(parents=True, exist_ok=True)
     meta = metadata_for(robot, command=command, seed=seed, epochs=epochs, kind=kind, train_env_seed=env_seed,
+                        worlds=worlds,
                         metrics=result.metrics["final_val_full_grid"])
     save_checkpoint(out / f"{kind}.pt", result.model, meta)
     (out / f"{kind}_metrics.json").write_text(json.dumps(
@@ -119,7 +131,7 @@ def verify(
 
     from locus_runtime.certificates import StateCertificates, load_checkpoint  # noqa: PLC0415
     from locus_runtime.profiles import load_profile  # noqa: PLC0415
-    from locus_runtime.verification import calibration, plot, verify as run_verification  # noqa: PLC0415
+    from locus_runtime.verification import calibration, far_goal_ratio, plot, verify as run_verification  # noqa: PLC0415
 
     torch.set_num_threads(threads)
     _, meta = load_checkpoint(checkpoint)
@@ -134,6 +146,7 @@ def verify(
         result["calibration"] = {"random": calibration(model, robot, calibration_samples, seed),
                                  **{suite: calibration(model, robot, calibration_samples, seed, suite=suite)
                                     for suite in suites}}
+        result["far_goal_V_over_prior"] = far_goal_ratio(model)
     if json_path is not None:
         json_path.parent.mkdir(parents=True, exist_ok=True)
         json_path.write_text(json.dumps(result, indent=1))
@@ -143,6 +156,9 @@ def verify(
     typer.echo(f"CBF constraint feasible at {result['feasible_fraction']:.4%} of {result['samples']} states "
                f"({result['infeasible']} infeasible), worst violation {result['worst_violation']:.4g}, "
                f"{result['wall_s']:.1f} s")
+    if "far_goal_V_over_prior" in result:
+        ratio = result["far_goal_V_over_prior"]
+        typer.echo(f"  V / prior at ρ = {ratio['rho']:g} m: {ratio['min']:.3g} … {ratio['max']:.3g}")
     for worlds, cal in result.get("calibration", {}).items():
         for name in ("learned", "prior"):
             rate = {k: "n/a" if v is None else f"{v:.2%}" for k, v in cal[name].items()}

@@ -1,0 +1,39 @@
+# The simulated robot with its control chain composed (docs/runtime.md, "Composed processes"):
+# certificate_evaluator, supervisor and motor_bridge run in one process, `control`, on one Zenoh
+# session, so certificates and cmd_vel reach the next node without the router. Otherwise as sim.yaml.
+# The price is fault isolation: the three live and die together.
+# Sim time: sim_world publishes `clock` and every node follows it, so `speed` (or `locus sim
+# --speed X`) runs the whole graph faster than real time. Lockstep makes sim_world wait (bounded)
+# at each scan for the command derived from it, so commands apply from the instant they were
+# observed, as in the in-process benchmark.
+description: Simulated paper robot, control chain in one process — sim world, lidar, odometry, certificates, supervisor, motor bridge, fault monitor
+robot: sim
+profile: paper
+scenario: sim_demo
+checkpoint: null          # null: the profile's shipped checkpoint (locus_runtime/checkpoints/paper/locus.pt)
+use_sim_time: true
+speed: 1.0
+bus:
+  endpoint: tcp/127.0.0.1:0   # 0: a free port, chosen by the launcher
+nodes:
+  sim_world:
+    params:
+      start_after: [lidar_sim, odometry, certificate_evaluator, supervisor, motor_bridge, fault_monitor]
+      lockstep: true
+      lockstep_timeout_s: 0.5
+  lidar_sim:
+    params: {seed: 0}
+  odometry:
+    params: {use_imu: true}
+  certificate_evaluator:
+    process: control
+    params: {goal_sync_s: 0.05, stale_grace_s: 0.01}
+  supervisor:
+    process: control
+    params: {seed: 0, certificate_timeout_s: 0.3}
+  motor_bridge:
+    process: control
+    params: {backend: sim, cmd_timeout_s: 0.25}
+  fault_monitor:
+    params:
+      topics: {scan: 0.5, certificates: 0.5, cmd_vel: 0.5, odom: 0.2}

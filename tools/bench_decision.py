@@ -1,0 +1,140 @@
+"""Decision time, batch of one, one thread: the fast evaluator beside the paths it replaced (issue 12).
+
+In one process and interleaved in blocks of BLOCK observations (each path runs with its own working
+set in cache, as it would alone), so a loaded machine slows every row alike and the ratios hold:
+eager `certificate_values`, the previous evaluator (`certificate_values` traced and frozen with
+TorchScript), today's `CandidateEvaluator`; each alone and inside a whole LOCUS decision
+(`LocusPolicy.act`: evaluator + hybrid controller), on the observations `locus eval` times, as wall
+time and as this thread's CPU time (which leaves out time the scheduler gave other processes). Also the
+largest difference from eager (relative where |x| > 1), and the batched rate (robots/s) `locus eval`
+and training see. Prints a table; `--json PATH` saves it with the load average.
+
+    python -m tools.bench_decision [--profile paper] [--samples 200] [--repeats 3]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+import warnings
+
+import numpy as np
+import torch
+
+BLOCK = 10
+
+class _Traced:
+    """The evaluator before issue 12: `certificate_values` traced and frozen, one call per 32 robots."""
+
+    def __init__(self, model, motions):
+        from locus_runtime.lookahead import certificate_values  # noqa: PLC0415
+
+        class Values(torch.nn.Module):
+            def __init__(self):
+                super().__init__()
+                self.model = model
+
+            def forward(self, points, goal):
+                return certificate_values(self.model, points, goal, motions)
+
+        self.module, self.fn = Values(), None
+
+    def __call__(self, points, goal):
+        from locus_runtime.controller import CandidateValues  # noqa: PLC0415
+
+        p = torch.as_tensor(np.asarray(points), dtype=torch.float32)
+        g = torch.as_tensor(np.asarray(goal), dtype=torch.float32)
+        with torch.inference_mode():
+            if self.fn is None:
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore", DeprecationWarning)
+                    self.fn = torch.jit.freeze(torch.jit.trace(self.module.eval(), (p[:1], g[:1]), check_trace=False))
+            parts = [self.fn(p[i:i + 32], g[i:i + 32]) for i in range(0, len(p), 32)]
+        h, v, hn, vn = (torch.cat(x).numpy().astype(np.float64) for x in zip(*parts))
+        return CandidateValues(h, v, hn, vn, np.linalg.norm(np.asarray(goal, dtype=np.float64), axis=-1))
+
+
+def _worst(a, b) -> float:
+    return max(float((np.abs(getattr(a, k) - getattr(b, k)) / np.maximum(1.0, np.abs(getattr(b, k)))).max())
+               for k in ("h", "V", "h_next", "V_next"))
+
+
+def main(argv=None) -> dict:
+    from locus_runtime.certificates import default_checkpoint, load_checkpoint  # noqa: PLC0415
+    from locus_runtime.evaluation import sample_observations  # noqa: PLC0415
+    from locus_runtime.lookahead import CandidateEvaluator, candidate_motions, evaluate_candidates  # noqa: PLC0415
+    from locus_runtime.policy import LocusPolicy  # noqa: PLC0415
+    from locus_runtime.profiles import load_profile  # noqa: PLC0415
+    from locus_runtime.world import Worlds, paper_scenarios  # noqa: PLC0415
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--profile", default="paper")
+    ap.add_argument("--samples", type=int, default=200)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--json")
+    args = ap.parse_args(argv)
+
+    torch.set_num_threads(1)
+    profile = load_profile(args.profile)
+    model, _ = load_checkpoint(default_checkpoint(profile.name), profile)
+    motions = candidate_motions(profile.grid(), profile.control_dt)
+    obs = sample_observations(Worlds(paper_scenarios(args.samples, 3, profile.world)), profile, args.samples)
+    fast = CandidateEvaluator(model, motions)
+    paths = {"eager": lambda p, g: evaluate_candidates(model, p, g, motions),
+             "traced (before)": _Traced(model, motions), "fast (now)": fast}
+    policies = {}
+    for name in ("traced (before)", "fast (now)"):
+        policies[name] = LocusPolicy(profile, model=model)
+        policies[name].evaluate = paths[name]
+        policies[name].reset(1, 0)
+
+    worst = {name: max(_worst(fn(o.points, o.goal), paths["eager"](o.points, o.goal)) for o in obs)
+             for name, fn in paths.items() if name != "eager"}
+    idx = np.zeros(1, dtype=np.int64)
+    calls = {f"values: {n}": (lambda fn: lambda o: fn(o.points, o.goal))(fn) for n, fn in paths.items()}
+    calls.update({f"decision: {n}": (lambda pol: lambda o: pol.act(o, idx))(pol) for n, pol in policies.items()})
+    times = {k: [] for k in calls}
+    for o in obs[:20]:  # warm up (and trace)
+        for fn in calls.values():
+            fn(o)
+    for _ in range(args.repeats):
+        for i in range(0, len(obs), BLOCK):
+            for k, fn in calls.items():
+                for o in obs[i:i + BLOCK]:
+                    start, cpu = time.perf_counter(), time.thread_time()
+                    fn(o)
+                    times[k].append((time.perf_counter() - start, time.thread_time() - cpu))
+    rows = {}
+    for k, v in times.items():
+        wall, cpu = np.asarray(v).T * 1e3
+        rows[k] = {"p50_ms": float(np.percentile(wall, 50)), "p99_ms": float(np.percentile(wall, 99)),
+                   "cpu_p50_ms": float(np.percentile(cpu, 50)), "cpu_p99_ms": float(np.percentile(cpu, 99))}
+
+    batch = min(len(obs), 128)
+    points, goals = np.concatenate([o.points for o in obs[:batch]]), np.concatenate([o.goal for o in obs[:batch]])
+    rate = {}
+    for name in ("traced (before)", "fast (now)"):
+        paths[name](points, goals)
+        start = time.perf_counter()
+        paths[name](points, goals)
+        rate[name] = batch / (time.perf_counter() - start)
+
+    result = {"profile": profile.name, "samples": len(obs), "repeats": args.repeats, "threads": 1,
+              "load_average": list(os.getloadavg()), "rows": rows, "largest_difference_vs_eager": worst,
+              "batched_robots_per_s": rate}
+    print(f"{'':34s} {'p50 ms':>8s} {'p99 ms':>8s} {'CPU p50':>8s} {'CPU p99':>8s}")
+    for k, r in rows.items():
+        print(f"{k:34s} {r['p50_ms']:8.3f} {r['p99_ms']:8.3f} {r['cpu_p50_ms']:8.3f} {r['cpu_p99_ms']:8.3f}")
+    for name in worst:
+        print(f"{name}: largest difference from eager {worst[name]:.1e}; batch of {batch}: {rate[name]:.0f} robots/s")
+    before, now = rows["decision: traced (before)"]["p50_ms"], rows["decision: fast (now)"]["p50_ms"]
+    print(f"decision p50 {before / now:.2f}× faster; load average {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(result, f, indent=2)
+    return result
+
+
+if __name__ == "__main__":
+    main()
