@@ -120,6 +120,15 @@ def ready_node(line: str) -> str | None:
     return str(rec.get("node", ""))
 
 
+def shutdown_record(line: str) -> dict | None:
+    """The JSON record of a `shutdown` log line (a node's last counters), else None."""
+    try:
+        rec = json.loads(line)
+    except ValueError:
+        return None
+    return rec if isinstance(rec, dict) and rec.get("event") == "shutdown" else None
+
+
 @dataclass
 class Proc:
     name: str
@@ -131,6 +140,7 @@ class Proc:
     failsafe: Callable[[], str] | None = None  # zeroes the actuators it drove, should it die unasked
     members: list[str] = field(default_factory=list)  # the graph nodes it runs (composed: several)
     ready_members: set = field(default_factory=set)
+    shutdowns: dict = field(default_factory=dict)  # node → its `shutdown` log record (counters), kept whole
     failsafe_node: str = ""  # the member whose actuators `failsafe` zeroes
 
     def note_ready(self, node: str) -> None:
@@ -213,6 +223,10 @@ class Launcher:
             proc.tail.append(line)
             if not proc.ready.is_set() and (who := ready_node(line)) is not None:
                 proc.note_ready(who)
+            if '"shutdown"' in line:  # kept apart: a burst of later lines (Zenoh's) can push it out of `tail`
+                record = shutdown_record(line)
+                if record is not None:
+                    proc.shutdowns[record.get("node") or proc.name] = record
             formatted = format_line(proc.name, line)
             self.lines.append(formatted)
             self.sink(formatted)

@@ -201,17 +201,8 @@ def run_sim(graph: GraphConfig, timeout_s: float, run_dir: str | Path, sink: Cal
 
 
 def shutdown_records(launcher: Launcher) -> dict[str, dict]:
-    """Each process's `shutdown` log record (counters of received / malformed / dropped, and sent)."""
-    out = {}
-    for proc in launcher.procs:
-        for line in proc.tail:
-            try:
-                rec = json.loads(line)
-            except ValueError:
-                continue
-            if isinstance(rec, dict) and rec.get("event") == "shutdown":
-                out[proc.name] = rec
-    return out
+    """Each node's `shutdown` log record (counters of received / malformed / dropped, and sent)."""
+    return {node: rec for proc in launcher.procs for node, rec in proc.shutdowns.items()}
 
 
 def save_outcome(outcome: SimOutcome, json_path: Path, png_path: Path | None, scenario, goal_tolerance: float) -> None:

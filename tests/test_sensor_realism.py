@@ -155,9 +155,10 @@ def test_eval_records_the_sensor_options(tmp_path):
     assert r["sensor"]["speckle_filter"]
 
 
-# Paper environments (seed 0) and lidar seeds where LOCUS, with σ = 1 cm, 5 % dropped and 1 % spurious
-# returns per native beam min-pooled without the speckle filter, collided (found in a 200-env run).
-COLLIDED_UNFILTERED = [(3, 1), (43, 2), (129, 0)]
+# Paper environments (seed 0) and lidar seeds where LOCUS (the shipped checkpoint), with σ = 1 cm, 5 %
+# dropped and 1 % spurious returns per native beam min-pooled without the speckle filter, collided (the
+# first three found, searching envs 0-199 with lidar seeds 0-2; re-found when the checkpoint changes).
+COLLIDED_UNFILTERED = [(3, 2), (24, 2), (30, 0)]
 
 
 def test_speckle_filter_keeps_locus_safe_where_it_collided_without(paper):
