@@ -306,8 +306,11 @@ class Launcher:
                     self.sink(f"[launcher] {proc.name} (pid {proc.pid}) exited with code {proc.popen.returncode}")
         return out
 
-    def stop(self, timeout: float = 5.0) -> dict[str, int]:
+    def stop(self, timeout: float = 10.0) -> dict[str, int]:
         """SIGTERM the nodes, then the recorder, then the router; SIGKILL whatever is left after `timeout`.
+
+        10 s, not less: a TurtleBot graph's eight nodes exit at once, each closing a Zenoh session and
+        its interpreter, and on two loaded cores one of them took over 5 s (a SIGKILL, exit −9, in CI).
 
         Returns exit codes. The recorder outlives the nodes so their last words are in the file. A
         node that waited for others (`start_after`: a simulator, a fake robot) stops after them, so

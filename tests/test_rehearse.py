@@ -59,7 +59,8 @@ def test_burger_rehearsal_reaches_the_goal_and_its_recording_checks(tmp_path):
     rec = tmp_path / "burger.mcap"
     proc, outcome = _rehearse(tmp_path, "--profile", "turtlebot3_burger", "--record", str(rec))
     assert proc.returncode == 0 and outcome["reached"] and not outcome["collided"], proc.stderr[-3000:]
-    assert all(code == 0 for code in outcome["exit_codes"].values()), outcome["exit_codes"]
+    bad_exits = {name: code for name, code in outcome["exit_codes"].items() if code != 0}
+    assert not bad_exits, f"{bad_exits}\n{proc.stderr[-3000:]}"
     counters = outcome["node_counters"]
     assert counters["lidar"]["sent"]["scan"] >= 5 * outcome["time_s"] * 0.8  # 5 Hz, the LDS-01's own rate
     assert counters["motor_bridge"]["sent"]["wheel_state"] >= 20 * outcome["time_s"] * 0.8
