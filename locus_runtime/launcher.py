@@ -214,7 +214,6 @@ class Launcher:
         proc = Proc(name, popen, members=members or [name])
         proc.reader = threading.Thread(target=self._pump, args=(proc,), daemon=True)
         proc.reader.start()
-        threading.Thread(target=self._watch, args=(proc,), daemon=True).start()
         self.procs.append(proc)
         return proc
 
@@ -231,16 +230,9 @@ class Launcher:
             formatted = format_line(proc.name, line)
             self.lines.append(formatted)
             self.sink(formatted)
-
-    def _watch(self, proc: Proc) -> None:
-        """Run the failsafe the moment the process exits unasked: on its own thread, so that a backlog of
-        log lines in `_pump` (a composed process logs for three nodes) cannot delay the zero command."""
         code = proc.popen.wait()
-        if proc.failsafe is None or self.stopping:
-            return
-        if proc.failsafe_node not in proc.ready_members and proc.reader is not None:
-            proc.reader.join(timeout=0.5)  # its `ready` line may still be in the pipe
-        if proc.failsafe_node in proc.ready_members and not self.stopping:  # ready: it may have driven
+        drove = proc.failsafe_node in proc.ready_members  # ready: it may have driven
+        if proc.failsafe is not None and drove and not self.stopping:
             self._run_failsafe(proc, code)
 
     def _run_failsafe(self, proc: Proc, code: int) -> None:
