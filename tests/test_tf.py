@@ -102,9 +102,11 @@ def test_world_to_odom_to_base_footprint_composes_to_the_ground_truth(recording)
                 truth_tf[stamp_ns(t.header)] = pose
     assert len(set(world_odom)) == 1  # fixed: no localisation runs
     odom_msgs = {stamp_ns(msg.header): msg.pose.pose for _, msg in decoded["/sim/odom"]}
-    for stamp, pose in odom_tf.items():  # the tf is the odometry message's pose
+    both = [stamp for stamp in odom_tf if stamp in odom_msgs]  # the recorder may join after the first odom
+    assert len(both) >= 0.9 * len(odom_tf)
+    for stamp in both:  # the tf is the odometry message's pose
         p = odom_msgs[stamp]
-        assert pose == pytest.approx((p.position.x, p.position.y, yaw(p.orientation)), abs=1e-9)
+        assert odom_tf[stamp] == pytest.approx((p.position.x, p.position.y, yaw(p.orientation)), abs=1e-9)
     driven, last, yaw_errors = 0.0, None, []
     for _, gt in decoded["/sim/ground_truth"]:
         p = gt.pose.pose
