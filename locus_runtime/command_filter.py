@@ -9,7 +9,9 @@ supervisor, whether a command (v, ω) is one the certificate allows:
   the evaluator only computed at the grid points, so an off-grid command has no certified h′ and is
   rejected rather than credited with a guess.
 - Allowed: that candidate satisfies the CBF condition h′ ≤ (1 − α_h)·h, or, when no candidate does,
-  it is (within `least_tol`) the least-violating one — what the controller falls back to.
+  it is (within `least_tol`) the least-violating one — what the controller falls back to. With
+  `turn_in_place_safe` (the profile's controller setting), a v = 0 candidate always satisfies it, as
+  the controller judges it (`controller.cbf_violation`).
 - Zero is always allowed: stopping is what every override falls back to.
 
 `CommandGuard` keeps what the bridge needs around the check (sender sessions, certificates by scan,
@@ -23,6 +25,8 @@ from collections import Counter, OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
+
+from locus_runtime.controller import cbf_violation
 
 ACCEPT_ZERO = "zero"
 ACCEPT_CBF = "cbf"
@@ -59,7 +63,7 @@ class Verdict:
 
 
 def check_command(u: tuple[float, float], cert: Certificate, alpha_h: float, scale: tuple[float, float],
-                  match_tol: float = 1e-3, least_tol: float = 1e-3) -> Verdict:
+                  match_tol: float = 1e-3, least_tol: float = 1e-3, turn_in_place_safe: bool = False) -> Verdict:
     """Whether command `u` = (v, ω) is allowed by `cert` (see the module docstring).
 
     `scale` = (v_scale, ω_scale) > 0 makes the matching distance unit-free (e.g. the profile's limits)."""
@@ -70,7 +74,7 @@ def check_command(u: tuple[float, float], cert: Certificate, alpha_h: float, sca
     index = int(dist.argmin())
     if dist[index] > match_tol:
         return Verdict(False, f"({v:.3f}, {w:.3f}) is no candidate of the certificate's grid")
-    violation = cert.h_next - (1.0 - alpha_h) * cert.h
+    violation = cbf_violation(cert.h, cert.h_next, cert.grid, alpha_h, turn_in_place_safe)
     mine = float(violation[index])
     if mine <= 0:
         return Verdict(True, ACCEPT_CBF, index, mine)
@@ -100,8 +104,9 @@ class CommandGuard:
     """
 
     def __init__(self, alpha_h: float, scale: tuple[float, float], history: int = 16, wait_s: float = 0.05,
-                 clear_s: float = 1.0, cbf_filter: bool = True):
+                 clear_s: float = 1.0, cbf_filter: bool = True, turn_in_place_safe: bool = False):
         self.alpha_h, self.scale, self.history = alpha_h, scale, history
+        self.turn_in_place_safe = turn_in_place_safe
         self.wait_s, self.clear_s, self.cbf_filter = wait_s, clear_s, cbf_filter
         self.sessions: set[str] = set()  # sessions declaring themselves as the command source
         self.certs: OrderedDict[float, Certificate] = OrderedDict()  # scan stamp (s) → its certificate
@@ -161,7 +166,7 @@ class CommandGuard:
         cert = self.certificate_for(stamp)
         if cert is None:
             return "no_certificate", f"no certificate for the scan at {stamp:.3f}"
-        verdict = check_command(u, cert, self.alpha_h, self.scale)
+        verdict = check_command(u, cert, self.alpha_h, self.scale, turn_in_place_safe=self.turn_in_place_safe)
         return ("", "") if verdict.accepted else ("cbf", verdict.reason)
 
     def reject(self, kind: str, now: float) -> tuple[str, int] | None:

@@ -10,6 +10,12 @@ least-violating candidate when that set is empty (`clf_term: leaky` uses the pap
 if the chosen input violates the CLF condition, switch to exploratory with h_0 = h, V_0 = V.
 Exploratory: sample from Pr(u) ∝ exp(−(λ1[h' − (1−α_h)h]₊ + λ2[|h' − h_0| − ε_h]₊ + λ3 v² + λ4 (ω/ω_max)²)),
 zero where the CBF condition fails or |h' − h_0| ≥ ε_h; back to goal-seeking once V < α_V V_0.
+
+Rules added to the paper's (each a `ControllerConfig` switch, measured there): goal-seeking prefers
+candidates meeting both conditions (`goal_needs_clf`), turns in place meet the CBF condition
+(`turn_in_place_safe`), the band re-centres when exploration has drifted out of it
+(`explore_reanchor`), and exploration also ends once the goal is nearer than at entry
+(`explore_exit_range`).
 """
 from __future__ import annotations
 
@@ -49,20 +55,25 @@ class HybridState:
     h0: np.ndarray  # (N,) h when exploration began
     V0: np.ndarray  # (N,) V when exploration began
     turn: np.ndarray | None = None  # (N,) ±1: turning direction preferred in this exploration
+    rho0: np.ndarray | None = None  # (N,) goal range when exploration began
 
     def __post_init__(self):
         if self.turn is None:
             self.turn = np.ones(len(self.mode))
+        if self.rho0 is None:
+            self.rho0 = np.zeros(len(self.mode))
 
     @classmethod
     def initial(cls, n: int) -> "HybridState":
-        return cls(np.zeros(n, dtype=np.int64), np.zeros(n), np.zeros(n), np.ones(n))
+        return cls(np.zeros(n, dtype=np.int64), np.zeros(n), np.zeros(n), np.ones(n), np.zeros(n))
 
     def take(self, idx) -> "HybridState":
-        return HybridState(self.mode[idx].copy(), self.h0[idx].copy(), self.V0[idx].copy(), self.turn[idx].copy())
+        return HybridState(self.mode[idx].copy(), self.h0[idx].copy(), self.V0[idx].copy(), self.turn[idx].copy(),
+                           self.rho0[idx].copy())
 
     def put(self, idx, sub: "HybridState") -> None:
-        self.mode[idx], self.h0[idx], self.V0[idx], self.turn[idx] = sub.mode, sub.h0, sub.V0, sub.turn
+        self.mode[idx], self.h0[idx], self.V0[idx] = sub.mode, sub.h0, sub.V0
+        self.turn[idx], self.rho0[idx] = sub.turn, sub.rho0
 
 
 @dataclass
@@ -80,6 +91,20 @@ def leaky_relu(x: np.ndarray, leak: float) -> np.ndarray:
     return np.maximum(x, leak * x)
 
 
+def cbf_violation(h: np.ndarray, h_next: np.ndarray, grid: np.ndarray, alpha_h: float,
+                  turn_in_place_safe: bool) -> np.ndarray:
+    """h' − (1 − α_h) h per candidate (…, K), ≤ 0 where the CBF condition holds; h (…,), grid (K, 2).
+
+    With `turn_in_place_safe`, clipped at 0 for the v = 0 candidates: a turn about the base centre
+    leaves every clearance of a disc footprint as it is. One function for the controller and the
+    motor bridge's guard, so both judge a command alike.
+    """
+    violation = h_next - (1 - alpha_h) * np.asarray(h)[..., None]
+    if turn_in_place_safe:
+        violation = np.where(grid[:, 0] == 0, np.minimum(violation, 0.0), violation)
+    return violation
+
+
 class HybridController:
     def __init__(self, profile: RobotProfile):
         self.profile = profile
@@ -92,8 +117,8 @@ class HybridController:
         self._moving = (self.grid != 0).any(1)[None, :]  # standing still explores nothing: a deadlock
 
     def cbf_violation(self, vals: CandidateValues) -> np.ndarray:
-        """(B, K): h' − (1 − α_h) h; ≤ 0 where the CBF condition holds."""
-        return vals.h_next - (1 - self.cfg.alpha_h) * vals.h[:, None]
+        """(B, K): h' − (1 − α_h) h; ≤ 0 where the CBF condition holds (`cbf_violation`)."""
+        return cbf_violation(vals.h, vals.h_next, self.grid, self.cfg.alpha_h, self.cfg.turn_in_place_safe)
 
     def goal_cost(self, vals: CandidateValues, cbf_viol: np.ndarray) -> np.ndarray:
         l1, l2, l3 = self.cfg.goal_lambdas
@@ -117,24 +142,32 @@ class HybridController:
     def select(self, vals: CandidateValues, state: HybridState, rng: np.random.Generator) -> tuple[Decision, HybridState]:
         b = len(vals.h)
         rows = np.arange(b)
-        mode, h0, V0, turn = state.mode.copy(), state.h0.copy(), state.V0.copy(), state.turn.copy()
+        mode, h0, V0 = state.mode.copy(), state.h0.copy(), state.V0.copy()
+        turn, rho0 = state.turn.copy(), state.rho0.copy()
         cbf_viol = self.cbf_violation(vals)
         cbf_ok_all = cbf_viol <= 0
         feasible = cbf_ok_all.any(1)
 
-        # exploratory → goal-seeking once V has dropped below α_V V_0
-        back = (mode == EXPLORATORY) & (vals.V < self.cfg.alpha_v * V0)
+        # exploratory → goal-seeking once V has dropped below α_V V_0, or the goal is nearer than at entry
+        back = vals.V < self.cfg.alpha_v * V0
+        if self.cfg.explore_exit_range:
+            back |= vals.rho < self.cfg.explore_exit_range * rho0
+        back &= mode == EXPLORATORY
         mode[back] = GOAL_SEEKING
 
         # goal-seeking: penalty argmin over the CBF-feasible candidates; with none, the least-violating one
         # (not the penalty argmin over all: a learned V of large scale can outbid λ3 there and drive on into
         # the obstacle; the motor bridge's guard would zero that command)
         cost = self.goal_cost(vals, cbf_viol)
-        cost = np.where(cbf_ok_all, cost, np.inf)
+        admissible = cbf_ok_all
+        if self.cfg.goal_needs_clf:  # with a candidate meeting both conditions, choose among those only
+            both = cbf_ok_all & (vals.V_next - self.cfg.alpha_v * vals.V[:, None] <= 0)
+            admissible = np.where(both.any(1)[:, None], both, cbf_ok_all)
+        cost = np.where(admissible, cost, np.inf)
         choice = np.where(feasible, cost.argmin(1), cbf_viol.argmin(1))
         clf_fails = vals.V_next[rows, choice] - self.cfg.alpha_v * vals.V > 0
         enter = (mode == GOAL_SEEKING) & clf_fails
-        mode[enter], h0[enter], V0[enter] = EXPLORATORY, vals.h[enter], vals.V[enter]
+        mode[enter], h0[enter], V0[enter], rho0[enter] = EXPLORATORY, vals.h[enter], vals.V[enter], vals.rho[enter]
         entering = int(enter.sum())
         if entering:  # a draw of none leaves the generator as it is: skipping it changes no later draw
             turn[enter] = rng.choice([-1.0, 1.0], entering)
@@ -153,6 +186,9 @@ class HybridController:
                 score = np.where(ok, -np.abs(vals.h_next[explore] - h0[explore, None]), -np.inf)
                 score = np.where(feasible[explore][:, None], score, -cbf_viol[explore])
                 pick = np.where(empty, score.argmax(1), pick)
+                if self.cfg.explore_reanchor:  # drifted off the h_0 level set: follow the one it is on
+                    drifted = np.flatnonzero(explore)[empty]
+                    h0[drifted] = vals.h[drifted]
             choice[explore] = pick
 
         at_goal = vals.rho < self.cfg.stop_fraction * self.profile.goal_tolerance
@@ -162,4 +198,4 @@ class HybridController:
         decision = Decision(u=u, index=index, mode=mode.copy(), cbf_feasible=feasible,
                             cbf_ok=cbf_ok_all[rows, choice] | at_goal, switched=mode != state.mode,
                             at_goal=at_goal)
-        return decision, HybridState(mode, h0, V0, turn)
+        return decision, HybridState(mode, h0, V0, turn, rho0)

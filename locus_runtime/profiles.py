@@ -108,6 +108,25 @@ class ControllerConfig:
     # centimetres off the ground truth that judges arrival: stopping right at the tolerance could
     # leave the robot just outside it for good.
     stop_fraction: float = 0.5
+    # Four rules of this implementation, not the paper's (README "Differences from the paper", row 8);
+    # False / 0 gives the paper's controller. Measured on 300 random worlds (seed 7), all four against
+    # none: paper 97.7 → 99.7 % goal, Burger 83 → 90 %, Waffle Pi 97.0 → 97.7 % (with their exploration below).
+    # Goal-seeking ranks only the candidates that satisfy the CBF and the CLF condition when any does:
+    # the penalty argmin alone can pick a slow input that fails the CLF (λ1‖u‖ outbids a small V
+    # decrease, e.g. facing away from a goal 0.4 m off) and then explores with a goal-reaching input at hand.
+    goal_needs_clf: bool = True
+    # A turn in place moves no point of a disc footprint: v = 0 candidates count as meeting the CBF
+    # condition (their violation is clipped at 0; the motor bridge's guard does the same). Without it a
+    # robot that crept to h ≈ 0 facing a box, with no reverse, may keep none of the turns that would
+    # let it drive away: the learned residual varies by millimetres with heading.
+    turn_in_place_safe: bool = True
+    # When no moving candidate stays within ε_h of h_0 (exploration drifted off the level set it began
+    # on), the band re-centres on the current h: otherwise the robot turns on the spot at the band's edge.
+    explore_reanchor: bool = True
+    # Exploration also ends once the goal is nearer than explore_exit_range · ρ_0 (ρ_0: at entry; 0: off).
+    # V < α_V V_0 alone rarely holds while following an obstacle: V's heading term grows with ρ and the
+    # robot faces along the obstacle, not at the goal.
+    explore_exit_range: float = 0.99
 
     def grid(self, v_min: float, v_max: float, omega_max: float) -> np.ndarray:
         """Candidate inputs (K, 2): n_v speeds x (n_omega + zero) turn rates, de-duplicated."""
@@ -141,6 +160,8 @@ class RobotProfile:
     def __post_init__(self):
         if not self.v_max > self.v_min >= 0:
             raise ConfigError("v_max: must exceed v_min >= 0 (the unicycle drives forward)")
+        if not 0 <= self.controller.explore_exit_range < 1:
+            raise ConfigError("controller.explore_exit_range: must be in [0, 1) (0 = off)")
         if self.controller.explore_temperature < 0:
             raise ConfigError("controller.explore_temperature: must be >= 0 (0 = argmax)")
         if self.omega_max <= 0:

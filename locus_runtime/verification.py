@@ -23,7 +23,7 @@ import numpy as np
 import torch
 
 from locus_runtime.certificates import StateCertificates
-from locus_runtime.controller import HybridController
+from locus_runtime.controller import cbf_violation
 from locus_runtime.dynamics import goal_in_body
 from locus_runtime.lidar import scan_points
 from locus_runtime.lookahead import CandidateEvaluator, CandidateValues, candidate_motions
@@ -76,12 +76,17 @@ def verify(model, profile: RobotProfile, samples: int = 100_000, seed: int = 0, 
     worlds = Worlds(paper_scenarios(n_env, seed, profile.world))
     env, poses, clearance = sample_states(worlds, profile, per_env, rng)
     env, poses, clearance = env[:samples], poses[:samples], clearance[:samples]
-    controller = HybridController(profile)
+    grid = profile.grid().astype(np.float64)
     motions = candidate_motions(profile.grid(), profile.control_dt)
     evaluate = CandidateEvaluator(model, motions)
     state_based = isinstance(model, StateCertificates)
     has_stop = bool((np.abs(profile.grid()).sum(1) == 0).any())
     alpha = profile.controller.alpha_h
+
+    def worst(vals) -> np.ndarray:
+        # the certificate's own condition, for every candidate: the controller's turn-in-place rule
+        # (`turn_in_place_safe`) would call every state feasible and verify nothing
+        return cbf_violation(vals.h, vals.h_next, grid, alpha, turn_in_place_safe=False).min(1)
     min_viol, h_all = np.empty(len(poses)), np.empty(len(poses))
     exact = np.zeros(len(poses), dtype=bool)
     for i in range(0, len(poses), BATCH):
@@ -89,7 +94,7 @@ def verify(model, profile: RobotProfile, samples: int = 100_000, seed: int = 0, 
         goal = goal_in_body(poses[sl], worlds.goals[env[sl]])
         if state_based:
             vals = _state_candidate_values(model, poses[sl], worlds.goals[env[sl]], motions, goal)
-            h_all[sl], min_viol[sl], exact[sl] = vals.h, controller.cbf_violation(vals).min(1), True
+            h_all[sl], min_viol[sl], exact[sl] = vals.h, worst(vals), True
         else:
             points = scan_points(worlds, poses[sl], profile.lidar, env=env[sl])
             with torch.inference_mode():
@@ -98,7 +103,7 @@ def verify(model, profile: RobotProfile, samples: int = 100_000, seed: int = 0, 
             near = (alpha * h > -EXACT_BAND) | (not has_stop)
             if near.any():
                 vals = evaluate(points[near], goal[near])
-                min_viol[i + np.flatnonzero(near)] = controller.cbf_violation(vals).min(1)
+                min_viol[i + np.flatnonzero(near)] = worst(vals)
             exact[i + np.flatnonzero(near)] = True
         if progress is not None:
             progress(min(i + BATCH, len(poses)), len(poses))

@@ -171,7 +171,8 @@ class MotorBridge(Node):
             return
         p = self.params
         self.guard = CommandGuard(self.profile.controller.alpha_h, (self.profile.v_max, self.profile.omega_max),
-                                  p.certificate_history, p.certificate_wait_s, p.reject_clear_s, p.cbf_filter)
+                                  p.certificate_history, p.certificate_wait_s, p.reject_clear_s, p.cbf_filter,
+                                  self.profile.controller.turn_in_place_safe)
         self.bus.watch_identity(p.cmd_source, self.on_identity)
         if p.cbf_filter:
             self.subscribe("certificates", self.on_certificate)

@@ -43,6 +43,18 @@ def test_the_least_violating_candidate_passes_when_none_satisfies():
     assert not check_command((2.0, 0.0), c, 0.3, SCALE).accepted
 
 
+def test_a_turn_in_place_passes_inside_the_margin_only_where_the_profile_counts_it_safe():
+    """h > 0 facing a box: only moving away meets the CBF condition, and a turn in place (v = 0) keeps every
+    clearance of a disc footprint. With turn_in_place_safe the guard judges it as the controller does."""
+    grid = np.array([[0.0, -3.0], [0.0, 0.0], [0.0, 3.0], [0.5, 0.0], [0.5, 3.0]])
+    c = Certificate(0.02, grid, np.array([0.025, 0.02, 0.021, 0.05, 0.013]))  # 0.7·h = 0.014: index 4 least
+    assert not check_command((0.0, 3.0), c, 0.3, SCALE).accepted
+    turn = check_command((0.0, 3.0), c, 0.3, SCALE, turn_in_place_safe=True)
+    assert turn.accepted and turn.reason == ACCEPT_CBF and turn.index == 2 and turn.violation == 0.0
+    assert check_command((0.5, 3.0), c, 0.3, SCALE, turn_in_place_safe=True).reason == ACCEPT_CBF
+    assert not check_command((0.5, 0.0), c, 0.3, SCALE, turn_in_place_safe=True).accepted  # driving in
+
+
 def test_zero_always_passes_and_off_grid_commands_never_do():
     c = cert(0.2, [9.0, 9.0, 9.0, 9.0, 9.0])
     assert check_command((0.0, 0.0), c, 0.3, SCALE).reason == ACCEPT_ZERO

@@ -77,14 +77,29 @@ def random_values(rng, b, k, rho=3.0):
                            V_next=rng.uniform(0.3, 6, (b, k)), rho=np.full(b, rho))
 
 
+@pytest.fixture(scope="module")
+def turtlebot():
+    from locus_runtime.profiles import load_profile
+    return load_profile("turtlebot3_burger")
+
+
+def with_settings(ctl: HybridController, **settings) -> HybridController:
+    ctl.cfg = type(ctl.cfg)(**{**ctl.cfg.__dict__, **settings})
+    return ctl
+
+
+@pytest.mark.parametrize("turn_in_place_safe", [False, True])
 @pytest.mark.parametrize("temperature", [1.0, 0.1, 0.0])
-def test_never_violates_cbf_when_a_feasible_candidate_exists(paper, temperature):
-    ctl = HybridController(paper)
-    ctl.cfg = type(ctl.cfg)(**{**ctl.cfg.__dict__, "explore_temperature": temperature})
+def test_never_violates_cbf_when_a_feasible_candidate_exists(paper, temperature, turn_in_place_safe):
+    ctl = with_settings(HybridController(paper), explore_temperature=temperature, turn_in_place_safe=turn_in_place_safe)
     rng = np.random.default_rng(0)
     k = len(ctl.grid)
+    infeasible = 0
     for trial in range(50):
         vals = random_values(rng, 64, k)
+        inside = slice(0, 64, 4)  # robots inside the margin where every candidate raises h
+        vals.h[inside] = 0.1
+        vals.h_next[inside] = 0.1 + np.abs(rng.normal(0, 0.1, (16, k)))
         state = HybridState(mode=rng.integers(0, 2, 64), h0=rng.uniform(-1.5, 0, 64), V0=rng.uniform(0.5, 6, 64))
         dec, _ = ctl.select(vals, state, rng)
         assert dec.cbf_ok[dec.cbf_feasible].all()
@@ -92,6 +107,9 @@ def test_never_violates_cbf_when_a_feasible_candidate_exists(paper, temperature)
         # with no feasible candidate the least-violating one is taken
         none = ~dec.cbf_feasible
         assert (viol[none, dec.index[none]] == viol[none].min(1)).all()
+        infeasible += none.sum()
+    # the grid has turns in place: with turn_in_place_safe they always count as safe
+    assert infeasible == 0 if turn_in_place_safe else infeasible > 0
 
 
 def test_mode_switching_records_h0_v0_and_returns(paper):
@@ -164,3 +182,65 @@ def test_exploration_never_stops_and_keeps_turning_one_way_in_a_corner(paper):
     state = HybridState(np.array([EXPLORATORY]), np.array([-0.5]), np.array([2.0]), np.array([-1.0]))
     picks = [ctl.select(vals, state, rng)[0].u[0] for _ in range(5)]
     assert all(u[0] == 0 and u[1] < 0 for u in picks)  # turning in place, always the same way
+
+
+def test_goal_seeking_keeps_a_clf_satisfying_input_the_penalty_would_pass_over(paper):
+    """Facing away from a near goal, only a fast turn lowers V by α_V; λ1‖u‖ prices it above standing still."""
+    k = len(paper.grid())
+    fast_turn = int(np.argmax(np.abs(paper.grid()[:, 1]) - paper.grid()[:, 0]))
+    v_next = np.full((1, k), 1.0)
+    v_next[0, fast_turn] = 0.985  # α_V V = 0.99: the only CLF-satisfying candidate, 0.015 better
+    vals = CandidateValues(h=np.array([-0.5]), V=np.array([1.0]), h_next=np.full((1, k), -0.5), V_next=v_next,
+                           rho=np.array([0.4]))
+    rng = np.random.default_rng(0)
+    dec, _ = with_settings(HybridController(paper), goal_needs_clf=True).select(vals, HybridState.initial(1), rng)
+    assert dec.mode[0] == GOAL_SEEKING and dec.index[0] == fast_turn
+    dec, _ = with_settings(HybridController(paper), goal_needs_clf=False).select(vals, HybridState.initial(1), rng)
+    assert dec.mode[0] == EXPLORATORY and dec.index[0] != fast_turn  # the paper's rule explores instead
+
+
+def test_exploration_band_recentres_when_the_robot_has_drifted_out_of_it(turtlebot):
+    """Every moving candidate leaves the ε_h band around h_0: the band moves to the current h, and the
+    next decision drives along the new level set instead of turning on the spot for good."""
+    ctl = with_settings(HybridController(turtlebot), explore_reanchor=True)
+    grid, eps = ctl.grid, turtlebot.controller.eps_h
+    k = len(grid)
+    h0, h = -0.01, -0.01 - eps  # at the band's lower edge
+    h_next = np.where(grid[:, 0] == 0, h, h - 0.02)[None]  # driving on leaves the band, turning stays at its edge
+    vals = CandidateValues(h=np.array([h]), V=np.array([3.0]), h_next=h_next, V_next=np.full((1, k), 4.0),
+                           rho=np.array([2.0]))
+    state = HybridState(np.array([EXPLORATORY]), np.array([h0]), np.array([2.0]), np.array([1.0]), np.array([1.5]))
+    rng = np.random.default_rng(0)
+    dec, state = ctl.select(vals, state, rng)
+    assert dec.u[0, 0] == 0 and state.h0[0] == h
+    dec, _ = ctl.select(vals, state, rng)
+    assert dec.mode[0] == EXPLORATORY and dec.u[0, 0] > 0
+    fixed = with_settings(HybridController(turtlebot), explore_reanchor=False)
+    state = HybridState(np.array([EXPLORATORY]), np.array([h0]), np.array([2.0]), np.array([1.0]), np.array([1.5]))
+    for _ in range(3):
+        dec, state = fixed.select(vals, state, rng)
+        assert dec.u[0, 0] == 0 and state.h0[0] == h0  # the paper's rule: on the spot, for good
+
+
+@pytest.mark.parametrize("rho, back", [(1.97, True), (1.995, False)])
+def test_exploration_ends_once_the_goal_is_nearer_than_at_entry(paper, rho, back):
+    """V can stay above V_0 while following an obstacle sideways (its heading term): range decides too."""
+    ctl = with_settings(HybridController(paper), explore_exit_range=0.99)
+    k = len(ctl.grid)
+    vals = CandidateValues(h=np.array([-0.5]), V=np.array([3.0]), h_next=np.full((1, k), -0.5),
+                           V_next=np.linspace(2.5, 3.5, k)[None], rho=np.array([rho]))
+    state = HybridState(np.array([EXPLORATORY]), np.array([-0.5]), np.array([2.0]), np.array([1.0]), np.array([2.0]))
+    dec, _ = ctl.select(vals, state, np.random.default_rng(0))
+    assert (dec.mode[0] == GOAL_SEEKING) == back
+    dec, _ = with_settings(ctl, explore_exit_range=0.0).select(vals, state, np.random.default_rng(0))
+    assert dec.mode[0] == EXPLORATORY  # V = 3 > α_V V_0: the paper's rule alone keeps exploring
+
+
+def test_entering_exploration_records_the_goal_range(paper):
+    ctl = HybridController(paper)
+    k = len(ctl.grid)
+    stuck = CandidateValues(h=np.array([-0.5]), V=np.array([2.0]), h_next=np.full((1, k), -0.45),
+                            V_next=np.full((1, k), 2.5), rho=np.array([1.3]))
+    dec, state = ctl.select(stuck, HybridState.initial(1), np.random.default_rng(0))
+    assert dec.mode[0] == EXPLORATORY and state.rho0[0] == 1.3
+    assert HybridState.initial(3).take(np.array([0, 2])).rho0.shape == (2,)

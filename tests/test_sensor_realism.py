@@ -1,5 +1,6 @@
 """Sensor realism in the benchmark: native beams, corruption per beam, min-pooling, the speckle filter,
 the thrown obstacle and the `locus eval` options that select them."""
+import dataclasses
 import json
 
 import numpy as np
@@ -179,7 +180,8 @@ def test_goal_seeking_without_a_feasible_candidate_takes_the_least_violating_one
     from locus_runtime.profiles import load_profile
 
     burger = load_profile("turtlebot3_burger")
-    ctl = HybridController(burger)
+    paper_rule = dataclasses.replace(burger.controller, turn_in_place_safe=False)  # else turns are feasible
+    ctl = HybridController(dataclasses.replace(burger, controller=paper_rule))
     k = len(ctl.grid)
     forward = int(np.flatnonzero((ctl.grid[:, 0] == ctl.grid[:, 0].max()) & (ctl.grid[:, 1] == 0))[0])
     stop = int(np.flatnonzero((ctl.grid == 0).all(1))[0])
@@ -191,3 +193,6 @@ def test_goal_seeking_without_a_feasible_candidate_takes_the_least_violating_one
     vals = CandidateValues(h=h, V=np.array([3377.0]), h_next=h_next, V_next=V_next, rho=np.array([1.1]))
     decision, _ = ctl.select(vals, HybridState.initial(1), np.random.default_rng(0))
     assert not decision.cbf_feasible[0] and decision.index[0] == stop
+    # as shipped, a turn in place counts as safe: that, not driving on, is what the robot does
+    decision, _ = HybridController(burger).select(vals, HybridState.initial(1), np.random.default_rng(0))
+    assert decision.cbf_feasible[0] and decision.u[0, 0] == 0 and decision.index[0] != forward

@@ -49,7 +49,12 @@ controller:
   # 15 m off, the paper's 1/2 (1 - cos phi) made turning toward it no progress. Measured on 20 open worlds
   # with goals 8-18 m away (120 s): 60 % reached, 59 % of the time exploring; with this term 100 %, 4.5 %.
   clf_heading_gain: 1.0
-  explore_lambdas: [1000.0, 1000.0, -0.1]
-  explore_turn_penalty: 10.0
-  explore_turn_bias: 0.0
-  explore_temperature: 1.0
+  # Exploration as the paper profile runs it (argmax, turning direction drawn on entry), with its speed
+  # preference at full speed: lambda3 v_max^2 = -4, so lambda3 = -4 / 0.26^2. The paper's -0.1 is worth
+  # nothing at 0.26 m/s: staying on the h_0 level set then favours turning on the spot. With the
+  # controller's rules (profiles.py, goal_needs_clf ...), 300 worlds, seed 7: sampling (T = 1, lambda3 = -0.1,
+  # turn penalty 10) 95.3 % goal, this 97.7 %.
+  explore_lambdas: [1000.0, 1000.0, -60.0]
+  explore_turn_penalty: 0.0
+  explore_turn_bias: 0.1
+  explore_temperature: 0.0
