@@ -50,10 +50,16 @@ def goal_features(goal: torch.Tensor, reach: float | None = None) -> torch.Tenso
 
     ρ̃ = ρ, or with `reach` R: R·tanh(ρ/R), ≈ ρ near the robot and never beyond R.
     """
+    return _features_and_range(goal, reach)[0]
+
+
+def _features_and_range(goal: torch.Tensor, reach: float | None) -> tuple[torch.Tensor, torch.Tensor]:
+    """`goal_features` and ρ (…, 1): V needs both, and one norm serves both (the same values; the
+    goal's gradient differs from two norms' by rounding, the weights' gradients not at all)."""
     rho = goal.norm(dim=-1, keepdim=True)
     unit = goal / rho.clamp_min(1e-9)
     seen = rho if reach is None else reach * torch.tanh(rho / reach)
-    return torch.cat([seen, unit[..., 1:2], unit[..., 0:1]], -1)
+    return torch.cat([seen, unit[..., 1:2], unit[..., 0:1]], -1), rho
 
 
 def squash(x: torch.Tensor, below: float, above: float) -> torch.Tensor:
@@ -62,6 +68,8 @@ def squash(x: torch.Tensor, below: float, above: float) -> torch.Tensor:
     Slope 1 at 0 from both sides (so a residual trained near zero barely changes), never reaching
     the bounds.
     """
+    if below == above:  # both branches are the same expression: the same values in 3 ops instead of 8
+        return above * torch.tanh(x / above)
     return torch.where(x >= 0, above * torch.tanh(x / above), below * torch.tanh(x / below))
 
 
@@ -152,15 +160,19 @@ class Certificates(nn.Module):
 
     def V(self, goal: torch.Tensor) -> torch.Tensor:
         reach = None if self.bounds is None else self.bounds.goal_reach
-        f = goal_features(goal, reach)
-        rho = goal.norm(dim=-1)
+        # x * x, not x**2; 1.0, not 1; (cos φ − 1)·(−½), not ½(1 − cos φ): the same values and gradients,
+        # but a power or a number on the left of a traced op costs a cast each call (the fast evaluator
+        # traces this)
+        f, rho = _features_and_range(goal, reach)
+        rho = rho.squeeze(-1)
+        rho2 = rho * rho
         residual = self.clf_net(f).squeeze(-1)
         if self.bounds is not None:
             residual = squash(residual, self.bounds.v_bound, self.bounds.v_bound)
-        heading = 0.5 * (1 - f[..., 2])
+        heading = (f[..., 2] - 1.0) * -0.5
         if self.bounds is not None and self.bounds.heading_gain:
-            heading = heading * (1 + self.bounds.heading_gain * rho**2)
-        return 0.5 * residual**2 + rho**2 + heading
+            heading = heading * (1.0 + self.bounds.heading_gain * rho2)
+        return 0.5 * (residual * residual) + rho2 + heading
 
 
 class StateCertificates(nn.Module):

@@ -47,24 +47,56 @@ CHUNK = 16  # robots per encoder pass: keeps the (chunk·R·(K+1), 48) activatio
 class _Tail(torch.nn.Module):
     """The small, many-op end of `certificate_values`, traced: the max-pool and `cbf_head` on the
     encoder's last layer (B, R, F·H), then h (`model.h_residual`, the nearest return) and `model.V` of
-    the goal seen from every frame (~45 ops: half the time traced). h and V come back stacked
-    (2, B, F): one conversion to numpy."""
+    the goal seen from every frame (~50 ops: half the time traced). h and V come back stacked
+    (2, B, F): one conversion to numpy. After freezing, `_single_precision_numbers` and
+    `_linear_as_addmm` rewrite the graph for fewer per-call casts; the values stay the same."""
 
     def __init__(self, model, origins: torch.Tensor, rotation: torch.Tensor, last_bias: torch.Tensor):
         super().__init__()
         self.model = model
-        self.register_buffer("origins", origins)
+        self.frames, self.hidden = origins.shape[0], last_bias.shape[0]  # constants in the trace
+        self.register_buffer("origins", origins[None])  # (1, F, 2)
         self.register_buffer("rotation", rotation)
         self.register_buffer("last_bias", last_bias)  # the encoder's, added after the max-pool
 
     def forward(self, z3, points, goal):
-        n, f = z3.shape[0], self.origins.shape[0]
-        code = z3.amax(1).view(n * f, -1) + self.last_bias
-        raw = self.model.cbf_head(code).view(n, f)
-        nearest = torch.cdist(points, self.origins[None], compute_mode="donot_use_mm_for_euclid_dist").amin(1)
+        # unsqueeze and view(-1, constant), not indexing and shapes: each index or shape is a traced op
+        code = z3.amax(1).view(-1, self.hidden) + self.last_bias
+        raw = self.model.cbf_head(code).view(-1, self.frames)
+        nearest = torch.cdist(points, self.origins, compute_mode="donot_use_mm_for_euclid_dist").amin(1)
         # the goal seen from every frame, with inverse_transform's arithmetic
-        seen = ((goal[:, None, :] - self.origins)[:, :, None, :] * self.rotation).sum(-1)
-        return torch.stack([self.model.h_residual(raw) - nearest + self.model.collision_margin, self.model.V(seen)])
+        seen = ((goal.unsqueeze(1) - self.origins).unsqueeze(2) * self.rotation).sum(-1)
+        h = self.model.h_residual(raw) - nearest + self.model.collision_margin
+        v = self.model.V(seen.view(-1, 2)).view(-1, self.frames)  # 2-D layers' inputs: see _linear_as_addmm
+        return torch.stack([h, v])
+
+
+def _single_precision_numbers(graph) -> None:
+    """The trace keeps each Python number (a bound, d_c, ½) as a 0-dim float64 tensor, which every
+    op on float32 then casts, each call (~3 µs an op, ~9 ops). As float32 they give the same values:
+    a float32 op computes in float32 and casts a double number to float32 first anyway."""
+    for node in graph.nodes():
+        if node.kind() == "prim::Constant" and node.output().type().kind() == "TensorType":
+            value = node.t("value")
+            if value.dim() == 0 and value.dtype == torch.float64:
+                node.t_("value", value.float())
+
+
+def _linear_as_addmm(graph) -> None:
+    """Each `linear` of a frozen (constant) weight as `addmm` with the weight transposed once, here:
+    `linear` transposes it each call and takes a slower GEMM path (~2 µs a layer, 6 layers). The same
+    GEMM on the same numbers; `_Tail` gives every layer a 2-D input, which `addmm` needs."""
+    for node in list(graph.nodes()):
+        if node.kind() != "aten::linear" or node.inputsAt(1).node().kind() != "prim::Constant":
+            continue
+        x, weight, bias = node.inputs()
+        with graph.insert_point_guard(node):
+            transposed = graph.insertConstant(weight.toIValue().t().contiguous())
+            one = graph.insertConstant(1)
+            addmm = graph.insertNode(graph.create("aten::addmm", [bias, x, transposed, one, one]))
+        addmm.output().setType(node.output().type())
+        node.output().replaceAllUsesWith(addmm.output())
+        node.destroy()
 
 
 class CandidateEvaluator:
@@ -120,46 +152,63 @@ class CandidateEvaluator:
         rotation = torch.stack([torch.stack([c, s], -1), torch.stack([-s, c], -1)], -2)  # (F, 2, 2): R(−θ)
         tail = _Tail(model, frames[:, :2].contiguous(), rotation, third.bias.clone())
         training = model.training
-        with warnings.catch_warnings():  # TorchScript is deprecated but is the compile-free option
+        # TorchScript is deprecated but is the compile-free option; tracing and freezing need the
+        # executor's optimisations on (a caller, or __call__, may have them off)
+        with warnings.catch_warnings(), torch.jit.optimized_execution(True):
             warnings.simplefilter("ignore", DeprecationWarning)
             example = (torch.zeros(1, 3, len(frames) * self._hidden), torch.ones(1, 3, 2), torch.ones(1, 2))
             self._tail = torch.jit.freeze(torch.jit.trace(tail.eval(), example, check_trace=False))
+        _single_precision_numbers(self._tail.graph)
+        _linear_as_addmm(self._tail.graph)
         model.train(training)  # eval() above is only what freezing asks for
         self._buffers.clear()
         self._version = self._weights_version()
 
     def _buffers_for(self, n: int, r: int) -> tuple[torch.Tensor, ...]:
+        """Buffers for n robots of r points, and the views of them each pass takes (a view costs ~1 µs)."""
         key = (n, r)
         if key not in self._buffers:
             f, hid = len(self._frames), self._hidden
             homogeneous = torch.ones(n * r, 3)  # column 2 stays 1: it multiplies the folded bias
-            self._buffers[key] = (homogeneous, torch.empty(n * r, f * hid), torch.empty(n * r * f, hid))
+            z1, z2 = torch.empty(n * r, f * hid), torch.empty(n * r * f, hid)
+            self._buffers[key] = (homogeneous[:, :2].view(n, r, 2), homogeneous, z1, z1.view(-1, hid), z2,
+                                  z1.view(n, r, f * hid))
         return self._buffers[key]
 
     def _encoder(self, points: torch.Tensor) -> torch.Tensor:
         """The encoder's last layer before its bias, (B, R, F·H), for points (B, R, 2)."""
-        n, r, f, hid = points.shape[0], points.shape[1], len(self._frames), self._hidden
-        homogeneous, z1, z2 = self._buffers_for(n, r)
-        homogeneous[:, :2].copy_(points.reshape(-1, 2))
+        xy, homogeneous, z1, z1_rows, z2, z3 = self._buffers_for(points.shape[0], points.shape[1])
+        xy.copy_(points)
         torch.mm(homogeneous, self._first, out=z1).relu_()  # (B·R, F·H): rows (robot, point), columns (frame, unit)
-        torch.addmm(self._second[1], z1.view(-1, hid), self._second[0], out=z2).relu_()
-        return torch.mm(z2, self._third, out=z1.view(-1, hid)).view(n, r, f * hid)
+        torch.addmm(self._second[1], z1_rows, self._second[0], out=z2).relu_()
+        torch.mm(z2, self._third, out=z1_rows)
+        return z3
 
     def __call__(self, points: np.ndarray, goal: np.ndarray) -> CandidateValues:
         goal = np.asarray(goal, dtype=np.float64)
-        p = torch.as_tensor(np.asarray(points), dtype=torch.float32)
-        g = torch.as_tensor(goal, dtype=torch.float32)
-        threads = torch.get_num_threads()
+        # numpy's cast and from_numpy: 2 µs each against 5 for as_tensor(dtype=); np.array copies, so the
+        # tensor is writable and contiguous whatever the caller passed
+        p = torch.from_numpy(np.array(points, dtype=np.float32))
+        g = torch.from_numpy(goal.astype(np.float32))
+        threads, optimize = torch.get_num_threads(), torch._C._get_graph_executor_optimize()
         torch.set_num_threads(1)  # see the class doc
         try:
             with torch.inference_mode():
                 if self._version != self._weights_version():
                     self._derive()
-                parts = [self._tail(self._encoder(p[i:i + CHUNK]), p[i:i + CHUNK], g[i:i + CHUNK])
-                         for i in range(0, len(p), CHUNK)]  # each (2, chunk, F): h and V
+                # The executor's optimising pass turns the tail's float32 numbers back into Python floats,
+                # which every op then wraps and casts again (~30 µs a call); unoptimised, it runs the frozen
+                # graph as it is. The flag is per thread, and restored below.
+                torch._C._set_graph_executor_optimize(False)
+                if len(p) <= CHUNK:  # the control loop's case: no slicing, no cat
+                    hv = self._tail(self._encoder(p), p, g)
+                else:
+                    hv = torch.cat([self._tail(self._encoder(p[i:i + CHUNK]), p[i:i + CHUNK], g[i:i + CHUNK])
+                                    for i in range(0, len(p), CHUNK)], 1)  # each (2, chunk, F): h and V
         finally:
             torch.set_num_threads(threads)
-        h, v = (parts[0] if len(parts) == 1 else torch.cat(parts, 1)).numpy().astype(np.float64)
+            torch._C._set_graph_executor_optimize(optimize)
+        h, v = hv.numpy().astype(np.float64)
         return CandidateValues(h[:, 0], v[:, 0], h[:, 1:], v[:, 1:], np.sqrt((goal * goal).sum(-1)))
 
 

@@ -9,6 +9,7 @@ bounds change, and at batch sizes that split into several chunks. The scans are 
 """
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -17,7 +18,8 @@ import torch
 
 from conftest import with_random_residuals
 from locus_runtime import lookahead
-from locus_runtime.certificates import Bounds, Certificates, StateCertificates, default_checkpoint, load_checkpoint
+from locus_runtime.certificates import (Bounds, Certificates, StateCertificates, default_checkpoint, load_checkpoint,
+                                        squash)
 from locus_runtime.lookahead import CandidateEvaluator, candidate_motions, evaluate_candidates
 from locus_runtime.profiles import load_profile
 
@@ -121,6 +123,70 @@ def test_batches_that_split_into_chunks(scans):
     # float64 input, as the simulator produces it, gives the same numbers
     assert_same(evaluate(points.astype(np.float64), goals.astype(np.float64)),
                 evaluate_candidates(model, points, goals, motions_of(profile)))
+
+
+def test_squash_with_equal_bounds_is_the_two_sided_formula():
+    """The one-branch form for below == above (every shipped checkpoint) gives the same values and
+    gradients as the two-sided `where`, on both sides and where it saturates."""
+    x = torch.linspace(-3.0, 3.0, 1001, requires_grad=True)
+    ours = squash(x, 0.05, 0.05)
+    (ours_grad,) = torch.autograd.grad(ours.sum(), x)
+    ref = torch.where(x >= 0, 0.05 * torch.tanh(x / 0.05), 0.05 * torch.tanh(x / 0.05))
+    (ref_grad,) = torch.autograd.grad(ref.sum(), x)
+    assert torch.equal(ours, ref) and torch.equal(ours_grad, ref_grad)
+
+
+@pytest.mark.parametrize("bounds", [Bounds(0.05, 0.15, 20.0, 28.3, heading_gain=1.0), Bounds(0.05, 0.05, 20.0, 28.3),
+                                    None], ids=["heading_gain", "equal_bounds", "unbounded"])
+def test_V_is_its_documented_formula(bounds):
+    """V(ρ, φ) = ½ r_V(V_ω(ρ̃, sin φ, cos φ))² + ρ² + ½(1 − cos φ)(1 + kρ²), written out plainly, gives
+    exactly `Certificates.V`'s values and the weights' gradients (what training uses); the goal's
+    gradient to rounding (ρ is computed once, so its two uses' gradients add before the norm's backward).
+    V is written for the fewest traced ops."""
+    torch.manual_seed(2)
+    model = with_random_residuals(Certificates(0.2, bounds=bounds), std=1.0)
+    goal = (torch.randn(64, 73, 2) * 8.0).requires_grad_()
+    rho = goal.norm(dim=-1)
+    sin, cos = goal[..., 1] / rho, goal[..., 0] / rho
+    seen = rho if bounds is None else bounds.goal_reach * torch.tanh(rho / bounds.goal_reach)
+    residual = model.clf_net(torch.stack([seen, sin, cos], -1)).squeeze(-1)
+    if bounds is not None:
+        b = bounds.v_bound
+        residual = torch.where(residual >= 0, b * torch.tanh(residual / b), b * torch.tanh(residual / b))
+    k = 0.0 if bounds is None else bounds.heading_gain
+    heading = 0.5 * (1 - cos) * (1 + k * rho**2) if k else 0.5 * (1 - cos)
+    ref = 0.5 * residual**2 + rho**2 + heading
+    ours = model.V(goal)
+    (goal_grad, *grads), (ref_goal_grad, *ref_grads) = (
+        torch.autograd.grad(v.sum(), [goal, *model.clf_net.parameters()]) for v in (ours, ref))
+    assert torch.equal(ours, ref)
+    assert all(torch.equal(a, b) for a, b in zip(grads, ref_grads))
+    torch.testing.assert_close(goal_grad, ref_goal_grad, rtol=1e-6, atol=1e-6)
+
+
+def test_inputs_of_any_layout_and_the_callers_settings(scans):
+    """Read-only, reversed and list inputs give the same values, without a warning; the evaluator works
+    with the caller's TorchScript optimisation off, and leaves it and the thread count as they were."""
+    profile = load_profile("paper")
+    model, _ = load_checkpoint(default_checkpoint("paper"))
+    points, goals = scans["paper_points"][:3], scans["paper_goals"][:3]
+    ref = evaluate_candidates(model, points, goals, motions_of(profile))
+    optimize, threads = torch._C._get_graph_executor_optimize(), torch.get_num_threads()
+    torch._C._set_graph_executor_optimize(False)
+    try:
+        evaluate = CandidateEvaluator(model, motions_of(profile))  # derives (traces) with the caller's flag off
+        read_only = points.copy()
+        read_only.setflags(write=False)
+        reversed_points = np.ascontiguousarray(points[:, ::-1])[:, ::-1]  # negative strides
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            for p in (read_only, reversed_points, points.tolist()):
+                assert_same(evaluate(p, goals.tolist()), ref)
+        assert torch._C._get_graph_executor_optimize() is False
+    finally:
+        torch._C._set_graph_executor_optimize(optimize)
+    evaluate(points, goals)
+    assert torch._C._get_graph_executor_optimize() == optimize and torch.get_num_threads() == threads
 
 
 def test_refuses_a_model_it_cannot_fold():

@@ -4,8 +4,9 @@ In one process and interleaved in blocks of BLOCK observations (each path runs w
 set in cache, as it would alone), so a loaded machine slows every row alike and the ratios hold:
 eager `certificate_values`, the previous evaluator (`certificate_values` traced and frozen with
 TorchScript), today's `CandidateEvaluator`; each alone and inside a whole LOCUS decision
-(`LocusPolicy.act`: evaluator + hybrid controller), on the observations `locus eval` times, as wall
-time and as this thread's CPU time (which leaves out time the scheduler gave other processes). Also the
+(`LocusPolicy.act`: evaluator + hybrid controller), and the controller's `select` alone, on the
+observations `locus eval` times, as wall time and as this thread's CPU time (which leaves out time
+the scheduler gave other processes). Also the
 largest difference from eager (relative where |x| > 1), and the batched rate (robots/s) `locus eval`
 and training see. Prints a table; `--json PATH` saves it with the load average.
 
@@ -94,6 +95,10 @@ def main(argv=None) -> dict:
     idx = np.zeros(1, dtype=np.int64)
     calls = {f"values: {n}": (lambda fn: lambda o: fn(o.points, o.goal))(fn) for n, fn in paths.items()}
     calls.update({f"decision: {n}": (lambda pol: lambda o: pol.act(o, idx))(pol) for n, pol in policies.items()})
+    # the controller's share: alone here (warm); in a decision it is about decision − values (after the encoder)
+    select_of = {id(o): fast(o.points, o.goal) for o in obs}
+    chooser, state, rng = policies["fast (now)"].controller, policies["fast (now)"].state, np.random.default_rng(0)
+    calls["select alone: HybridController"] = lambda o: chooser.select(select_of[id(o)], state.take(idx), rng)
     times = {k: [] for k in calls}
     for o in obs[:20]:  # warm up (and trace)
         for fn in calls.values():
