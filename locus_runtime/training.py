@@ -309,19 +309,23 @@ def leaky(x: torch.Tensor, leak: float) -> torch.Tensor:
     return torch.maximum(x, leak * x)
 
 
-def goal_cost(profile: RobotProfile, h, V, h_next, V_next, u_norm: torch.Tensor) -> torch.Tensor:
+def goal_cost(profile: RobotProfile, h, V, h_next, V_next, u: torch.Tensor) -> torch.Tensor:
     """The controller's goal-seeking penalty cost (`HybridController.goal_cost`) in differentiable torch.
 
-    h, V (B,); h', V' (B, S); u_norm the candidates' ‖u‖, (S,) or (B, S).
+    h, V (B,); h', V' (B, S); u the candidate inputs (v, ω), (S, 2) or (B, S, 2). As in the controller,
+    a turn in place meets the CBF condition when the profile says so (`controller.cbf_violation`).
     """
     cfg = profile.controller
     l1, l2, l3 = cfg.goal_lambdas
     clf = V_next - cfg.alpha_v * V[:, None]
     clf_term = clf if cfg.clf_term == "linear" else leaky(clf, cfg.leak)
-    return l1 * u_norm + l2 * clf_term + l3 * leaky(h_next - (1 - cfg.alpha_h) * h[:, None], cfg.leak)
+    cbf = h_next - (1 - cfg.alpha_h) * h[:, None]
+    if cfg.turn_in_place_safe:
+        cbf = torch.where(u[..., 0] == 0, cbf.clamp_max(0.0), cbf)
+    return l1 * u.norm(dim=-1) + l2 * clf_term + l3 * leaky(cbf, cfg.leak)
 
 
-def loss_terms(cfg: TrainConfig, profile: RobotProfile, h, V, h_next, V_next, u_norm, clearance,
+def loss_terms(cfg: TrainConfig, profile: RobotProfile, h, V, h_next, V_next, u, clearance,
                goal_range, nearest=None) -> dict:
     """The training loss split into its terms (tensors) plus label-accuracy diagnostics (floats).
 
@@ -340,7 +344,7 @@ def loss_terms(cfg: TrainConfig, profile: RobotProfile, h, V, h_next, V_next, u_
     safe_term = cfg.safe_weight * torch.relu(cfg.eps_h + h[safe]).mean() if safe.any() else zero
     unsafe_term = (cfg.unsafe_weight * torch.relu(cfg.eps_h - h[labelled_unsafe]).mean() if labelled_unsafe.any()
                    else zero)
-    cost = goal_cost(profile, h, V, h_next, V_next, u_norm)
+    cost = goal_cost(profile, h, V, h_next, V_next, u)
     best, chosen = cost.min(1)
     descent = torch.relu(cfg.descent_margin + best[seek])
     descent_term = cfg.descent_weight * descent.mean() if seek.any() else zero
@@ -371,7 +375,7 @@ class Learner:
         grid = torch.as_tensor(profile.grid(), dtype=torch.float32)
         self.motions = candidate_motions(profile.grid(), profile.control_dt)
         self.evaluate = CandidateEvaluator(model, self.motions)
-        self.u_norm = grid.norm(dim=1)
+        self.grid = grid  # (K, 2) candidate inputs
         self.goal_world = torch.as_tensor(scenario.goal, dtype=torch.float32)
 
     def values(self, batch: StateSamples, cand: np.ndarray):
@@ -395,13 +399,13 @@ class Learner:
         if not self.state_based:  # the controller's compiled evaluator (re-traced as the weights change)
             cv = self.evaluate(data.points, data.goals)
             vals = tuple(torch.as_tensor(x, dtype=torch.float32) for x in (cv.h, cv.V, cv.h_next, cv.V_next))
-            return (*vals, goal_cost(self.profile, *vals, self.u_norm))
+            return (*vals, goal_cost(self.profile, *vals, self.grid))
         out = []
         with torch.inference_mode():
             for i in range(0, len(data), chunk):
                 part = data.take(slice(i, i + chunk))
                 vals = self.values(part, self.all_candidates(len(part)))
-                out.append((*vals, goal_cost(self.profile, *vals, self.u_norm)))
+                out.append((*vals, goal_cost(self.profile, *vals, self.grid)))
         return tuple(torch.cat(x) for x in zip(*out))
 
     def select_candidates(self, data: StateSamples, keep: int) -> None:
@@ -436,11 +440,11 @@ def evaluate(learner: Learner, cfg: TrainConfig, data: StateSamples, full_grid: 
     with torch.inference_mode():
         if full_grid:
             *vals, _ = learner.full_grid_costs(data)
-            u_norm = learner.u_norm
+            u = learner.grid
         else:
             vals = learner.values(data, data.candidates)
-            u_norm = learner.u_norm[torch.as_tensor(data.candidates)]
-        terms = loss_terms(cfg, learner.profile, *vals, u_norm, torch.as_tensor(data.clearance),
+            u = learner.grid[torch.as_tensor(data.candidates)]
+        terms = loss_terms(cfg, learner.profile, *vals, u, torch.as_tensor(data.clearance),
                            torch.as_tensor(np.linalg.norm(data.goals, axis=1)), learner.nearest(data))
     out = {k: float(v) for k, v in terms.items()}
     out["loss"] = out["safe"] + out["unsafe"] + out["descent"] + out["clf"] + out["residual"]
@@ -502,8 +506,8 @@ def train(profile: RobotProfile, cfg: TrainConfig = TrainConfig(),
         n_batches = 0
         for i in range(0, len(order), cfg.batch_size):
             batch = train_set.take(order[i:i + cfg.batch_size])
-            u_norm = learner.u_norm[torch.as_tensor(batch.candidates)]
-            terms = loss_terms(cfg, profile, *learner.values(batch, batch.candidates), u_norm,
+            u = learner.grid[torch.as_tensor(batch.candidates)]
+            terms = loss_terms(cfg, profile, *learner.values(batch, batch.candidates), u,
                                torch.as_tensor(batch.clearance), torch.as_tensor(np.linalg.norm(batch.goals, axis=1)),
                                learner.nearest(batch))
             l2 = cfg.l2_weight * l2_penalty(model)

@@ -28,16 +28,22 @@ def _samples(n=40, seed=0, worlds="paper"):
     return training_set, training_set.uniform_samples(n, np.random.default_rng(seed))
 
 
-def test_goal_cost_matches_the_controller():
+@pytest.mark.parametrize("turn_in_place_safe", [True, False])
+def test_goal_cost_matches_the_controller(turn_in_place_safe):
+    import dataclasses  # noqa: PLC0415
+
+    profile = dataclasses.replace(PAPER, controller=dataclasses.replace(PAPER.controller,
+                                                                         turn_in_place_safe=turn_in_place_safe))
     torch.manual_seed(0)
     model = with_random_residuals(Certificates(PAPER.collision_margin))
     _, data = _samples()
     motions = candidate_motions(PAPER.grid(), PAPER.control_dt)
     with torch.no_grad():
         vals = certificate_values(model, torch.as_tensor(data.points), torch.as_tensor(data.goals).float(), motions)
-        ours = goal_cost(PAPER, *vals, torch.as_tensor(PAPER.grid()).norm(dim=1)).numpy()
+        vals = (vals[0], vals[1], vals[2] + 0.3, vals[3])  # h' raised: turns in place violate too
+        ours = goal_cost(profile, *vals, torch.as_tensor(PAPER.grid())).numpy()
     h, v, hn, vn = (x.numpy().astype(np.float64) for x in vals)
-    controller = HybridController(PAPER)
+    controller = HybridController(profile)
     cand = CandidateValues(h, v, hn, vn, np.linalg.norm(data.goals, axis=1))
     np.testing.assert_allclose(ours, controller.goal_cost(cand, controller.cbf_violation(cand)), rtol=1e-4, atol=1e-4)
 
@@ -99,7 +105,7 @@ def test_unsafe_labels_skip_states_the_lidar_cannot_see():
     assert PAPER.lidar.blind_distance() == 0.0
     h = torch.tensor([-1.0, -1.0])  # both called safe
     clearance = torch.tensor([0.05, 0.18])  # both unsafe; the first is closer than the LDS-01 sees
-    terms = loss_terms(TrainConfig(), burger, h, torch.ones(2), h[:, None], torch.ones(2, 1), torch.ones(1), clearance,
+    terms = loss_terms(TrainConfig(), burger, h, torch.ones(2), h[:, None], torch.ones(2, 1), torch.tensor([[1.0, 0.0]]), clearance,
                        torch.ones(2))
     assert terms["unsafe_acc"] == 0.0 and float(terms["unsafe"]) == pytest.approx(100 * 1.01)  # only the second
 
@@ -117,7 +123,7 @@ def test_descent_is_asked_only_where_a_clf_can_descend():
     h = torch.tensor([-1.0, -1.0])
     V = torch.tensor([1.0, 1.0])
     V_next = torch.tensor([[5.0], [5.0]])  # no descent anywhere
-    terms = loss_terms(TrainConfig(), burger, h, V, h[:, None], V_next, torch.zeros(1), torch.ones(2),
+    terms = loss_terms(TrainConfig(), burger, h, V, h[:, None], V_next, torch.zeros(1, 2), torch.ones(2),
                        torch.tensor([1.0, reach + 1.0]))
     assert terms["descent_ok"] == 0.0 and float(terms["descent"]) == pytest.approx(0.1 + 5 - burger.controller.alpha_v
                                                                                 + 1e3 * 0.001 * (-1 + 0.7), rel=1e-4)
