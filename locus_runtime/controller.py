@@ -115,6 +115,7 @@ class HybridController:
         self._omega_frac = self.grid[None, :, 1] / profile.omega_max
         self._v_squared = self.grid[None, :, 0] ** 2
         self._moving = (self.grid != 0).any(1)[None, :]  # standing still explores nothing: a deadlock
+        self._driving = self.grid[None, :, 0] != 0
 
     def cbf_violation(self, vals: CandidateValues) -> np.ndarray:
         """(B, K): h' − (1 − α_h) h; ≤ 0 where the CBF condition holds (`cbf_violation`)."""
@@ -186,9 +187,11 @@ class HybridController:
                 score = np.where(ok, -np.abs(vals.h_next[explore] - h0[explore, None]), -np.inf)
                 score = np.where(feasible[explore][:, None], score, -cbf_viol[explore])
                 pick = np.where(empty, score.argmax(1), pick)
-                if self.cfg.explore_reanchor:  # drifted off the h_0 level set: follow the one it is on
-                    drifted = np.flatnonzero(explore)[empty]
-                    h0[drifted] = vals.h[drifted]
+            if self.cfg.explore_reanchor:
+                # drifted off the h_0 level set (nothing that drives stays in the band; turning on the
+                # spot at its edge explores nothing): follow the level set the robot is on
+                drifted = ~np.isfinite(np.where(self._driving, logits, -np.inf)).any(1)
+                h0[np.flatnonzero(explore)[drifted]] = vals.h[explore][drifted]
             choice[explore] = pick
 
         at_goal = vals.rho < self.cfg.stop_fraction * self.profile.goal_tolerance

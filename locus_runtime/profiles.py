@@ -120,8 +120,9 @@ class ControllerConfig:
     # robot that crept to h ≈ 0 facing a box, with no reverse, may keep none of the turns that would
     # let it drive away: the learned residual varies by millimetres with heading.
     turn_in_place_safe: bool = True
-    # When no moving candidate stays within ε_h of h_0 (exploration drifted off the level set it began
-    # on), the band re-centres on the current h: otherwise the robot turns on the spot at the band's edge.
+    # When no candidate that drives (v ≠ 0) stays within ε_h of h_0 (exploration drifted off the level set
+    # it began on), the band re-centres on the current h: otherwise the robot turns on the spot at the
+    # band's edge for good (the argmax flips between two turns, or nothing is in the band at all).
     explore_reanchor: bool = True
     # Exploration also ends once the goal is nearer than explore_exit_range · ρ_0 (ρ_0: at entry; 0: off).
     # V < α_V V_0 alone rarely holds while following an obstacle: V's heading term grows with ρ and the

@@ -215,6 +215,14 @@ def test_exploration_band_recentres_when_the_robot_has_drifted_out_of_it(turtleb
     assert dec.u[0, 0] == 0 and state.h0[0] == h
     dec, _ = ctl.select(vals, state, rng)
     assert dec.mode[0] == EXPLORATORY and dec.u[0, 0] > 0
+    # turning on the spot stays in the band, driving does not: that explores nothing either
+    h_next = np.where(grid[:, 0] == 0, h + 1e-3, h - 0.02)[None]
+    vals = CandidateValues(h=np.array([h]), V=np.array([3.0]), h_next=h_next, V_next=np.full((1, k), 4.0),
+                           rho=np.array([2.0]))
+    state = HybridState(np.array([EXPLORATORY]), np.array([h0]), np.array([2.0]), np.array([1.0]), np.array([1.5]))
+    dec, state = ctl.select(vals, state, rng)
+    assert dec.u[0, 0] == 0 and state.h0[0] == h
+    assert ctl.select(vals, state, rng)[0].u[0, 0] > 0
     fixed = with_settings(HybridController(turtlebot), explore_reanchor=False)
     state = HybridState(np.array([EXPLORATORY]), np.array([h0]), np.array([2.0]), np.array([1.0]), np.array([1.5]))
     for _ in range(3):
