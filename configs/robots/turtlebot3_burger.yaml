@@ -55,7 +55,7 @@ controller:
   # preference at full speed: lambda3 v_max^2 = -4, so lambda3 = -4 / 0.21^2. The paper's -0.1 is worth
   # nothing at 0.21 m/s: staying on the h_0 level set then favours turning on the spot. With the
   # controller's rules (profiles.py, goal_needs_clf ...), 300 worlds, seed 7: sampling (T = 1, lambda3 = -0.1,
-  # turn penalty 10) 83.0 % goal, this 89.7 %.
+  # turn penalty 10) 83.0 % goal, this 90.7 %.
   explore_lambdas: [1000.0, 1000.0, -90.0]
   explore_turn_penalty: 0.0
   explore_turn_bias: 0.1
