@@ -41,6 +41,20 @@ def certificate_values(model, points: torch.Tensor, goal: torch.Tensor, motions:
     return h_all[:, 0], v_all[:, 0], h_all[:, 1:], v_all[:, 1:]
 
 
+class CertificateValuesModule(torch.nn.Module):
+    """`certificate_values` for one model and candidate set as a module (points, goal) → (h, V, h', V'):
+    what `torch.jit.trace` and `torch.onnx.export` take (the benchmarks compare such builds with
+    `CandidateEvaluator`)."""
+
+    def __init__(self, model, motions: torch.Tensor):
+        super().__init__()
+        self.model = model
+        self.register_buffer("motions", motions)
+
+    def forward(self, points, goal):
+        return certificate_values(self.model, points, goal, self.motions)
+
+
 CHUNK = 16  # robots per encoder pass: keeps the (chunk·R·(K+1), 48) activations in cache
 
 

@@ -29,17 +29,9 @@ class _Traced:
     """The evaluator before issue 12: `certificate_values` traced and frozen, one call per 32 robots."""
 
     def __init__(self, model, motions):
-        from locus_runtime.lookahead import certificate_values  # noqa: PLC0415
+        from locus_runtime.lookahead import CertificateValuesModule  # noqa: PLC0415
 
-        class Values(torch.nn.Module):
-            def __init__(self):
-                super().__init__()
-                self.model = model
-
-            def forward(self, points, goal):
-                return certificate_values(self.model, points, goal, motions)
-
-        self.module, self.fn = Values(), None
+        self.module, self.fn = CertificateValuesModule(model, motions), None
 
     def __call__(self, points, goal):
         from locus_runtime.controller import CandidateValues  # noqa: PLC0415

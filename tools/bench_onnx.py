@@ -34,7 +34,8 @@ def main() -> None:
 
     from locus_runtime.certificates import default_checkpoint, load_checkpoint  # noqa: PLC0415
     from locus_runtime.evaluation import sample_observations  # noqa: PLC0415
-    from locus_runtime.lookahead import CandidateEvaluator, candidate_motions, certificate_values  # noqa: PLC0415
+    from locus_runtime.lookahead import (CandidateEvaluator, CertificateValuesModule,  # noqa: PLC0415
+                                         candidate_motions)
     from locus_runtime.profiles import load_profile  # noqa: PLC0415
     from locus_runtime.world import Worlds, paper_scenarios  # noqa: PLC0415
 
@@ -47,15 +48,8 @@ def main() -> None:
     inputs = [(o.points.astype(np.float32), o.goal.astype(np.float32)) for o in obs]
 
     path = Path(tempfile.mkdtemp()) / "certificate_values.onnx"
-    class Values(torch.nn.Module):
-        def __init__(self):
-            super().__init__()
-            self.model = model
-
-        def forward(self, points, goal):
-            return certificate_values(self.model, points, goal, motions)
-
-    torch.onnx.export(Values().eval(), tuple(torch.as_tensor(x) for x in inputs[0]), str(path),
+    torch.onnx.export(CertificateValuesModule(model, motions).eval(), tuple(torch.as_tensor(x) for x in inputs[0]),
+                      str(path),
                       input_names=["points", "goal"], output_names=["h", "V", "h_next", "V_next"],
                       dynamic_axes={"points": {0: "batch"}, "goal": {0: "batch"}}, opset_version=17, dynamo=False)
     options = ort.SessionOptions()
