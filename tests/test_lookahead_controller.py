@@ -252,3 +252,18 @@ def test_entering_exploration_records_the_goal_range(paper):
     dec, state = ctl.select(stuck, HybridState.initial(1), np.random.default_rng(0))
     assert dec.mode[0] == EXPLORATORY and state.rho0[0] == 1.3
     assert HybridState.initial(3).take(np.array([0, 2])).rho0.shape == (2,)
+
+
+@pytest.mark.parametrize("value", [1.0, -0.1, 1.5])
+def test_a_profile_with_a_bad_explore_exit_range_fails_at_load_naming_the_key(tmp_path, value):
+    import yaml  # noqa: PLC0415
+
+    from locus_runtime.config import ConfigError, find_config  # noqa: PLC0415
+    from locus_runtime.profiles import load_profile  # noqa: PLC0415
+
+    data = yaml.safe_load(find_config("robots/turtlebot3_burger.yaml").read_text())
+    data["controller"]["explore_exit_range"] = value
+    path = tmp_path / "bad.yaml"
+    path.write_text(yaml.safe_dump(data))
+    with pytest.raises(ConfigError, match="controller.explore_exit_range"):
+        load_profile(path)
