@@ -118,6 +118,17 @@ def start_at_prior(cbf_head: nn.Sequential, clf_net: nn.Sequential) -> None:
     nn.init.zeros_(clf_net[-1].bias)
 
 
+def fold_motions(first: nn.Linear, motions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The first layer seen from M displaced frames (M, 3): (ax, ay, bias), each (M, H), such that
+    first(T⁻¹o) = ax·o.x + ay·o.y + bias. The lookahead o' = T⁻¹ o is affine in o, which is what lets
+    it fold into the layer (used by `Certificates.h_after` and the fast `CandidateEvaluator`)."""
+    w, b = first.weight, first.bias  # (H, 2), (H,)
+    c, s = torch.cos(motions[:, 2:3]), torch.sin(motions[:, 2:3])  # M, 1
+    ax = w[:, 0] * c - w[:, 1] * s  # M, H: coefficient of (o - t).x
+    ay = w[:, 0] * s + w[:, 1] * c
+    return ax, ay, b - motions[:, 0:1] * ax - motions[:, 1:2] * ay
+
+
 class Certificates(nn.Module):
     """oCBF + oCLF. `h` takes lidar points (…, R, 2); `V` takes the goal in the robot frame (…, 2)."""
 
@@ -141,12 +152,8 @@ class Certificates(nn.Module):
         one (B·R, 2) × (2, M·48) product replaces transforming B·M·R points — same math, fewer ops.
         """
         first, second, third = self.encoder[0], self.encoder[2], self.encoder[4]
-        w, b = first.weight, first.bias  # (48, 2), (48,)
-        c, s = torch.cos(motions[:, 2:3]), torch.sin(motions[:, 2:3])  # M, 1
-        ax = w[:, 0] * c - w[:, 1] * s  # M, 48: coefficient of (o - t).x
-        ay = w[:, 0] * s + w[:, 1] * c
-        bias = b - motions[:, 0:1] * ax - motions[:, 1:2] * ay  # M, 48
-        n, r, m, k = points.shape[0], points.shape[1], motions.shape[0], w.shape[0]
+        ax, ay, bias = fold_motions(first, motions)  # each (M, 48)
+        n, r, m, k = points.shape[0], points.shape[1], motions.shape[0], ax.shape[1]
         z = points.reshape(-1, 2) @ torch.stack([ax, ay]).reshape(2, m * k)
         z = torch.relu(z.view(n, r, m, k) + bias)
         z = torch.relu(second(z))

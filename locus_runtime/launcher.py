@@ -102,13 +102,9 @@ def format_line(name: str, line: str) -> str:
     return f"[{name}] {tag}{event} {extra}".rstrip()
 
 
-def is_ready_line(line: str) -> bool:
-    """A JSON log line with event `ready` (nodes, router and recorder all log one)."""
-    return ready_node(line) is not None
-
-
 def ready_node(line: str) -> str | None:
-    """Who logged this `ready` line (its `node` field, '' if none); None for any other line."""
+    """Who logged this JSON `ready` line (its `node` field, '' if none; nodes, router and recorder all
+    log one); None for any other line."""
     if '"ready"' not in line:
         return None
     try:

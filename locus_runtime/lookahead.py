@@ -11,7 +11,7 @@ import warnings
 import numpy as np
 import torch
 
-from locus_runtime.certificates import Certificates
+from locus_runtime.certificates import Certificates, fold_motions
 from locus_runtime.controller import CandidateValues
 from locus_runtime.dynamics import arc_motion
 
@@ -154,15 +154,13 @@ class CandidateEvaluator:
         if not isinstance(model, Certificates):
             raise TypeError(f"CandidateEvaluator needs a Certificates model, got {type(model).__name__}")
         first, second, third = model.encoder[0], model.encoder[2], model.encoder[4]
-        w, b, frames = first.weight, first.bias, self._frames  # the fold of Certificates.h_after
-        c, s = torch.cos(frames[:, 2:3]), torch.sin(frames[:, 2:3])
-        ax, ay = w[:, 0] * c - w[:, 1] * s, w[:, 0] * s + w[:, 1] * c
-        bias = b - frames[:, 0:1] * ax - frames[:, 1:2] * ay
-        self._hidden = w.shape[0]
+        frames = self._frames
+        ax, ay, bias = fold_motions(first, frames)
+        self._hidden = ax.shape[1]
         self._first = torch.stack([ax, ay, bias]).reshape(3, -1).contiguous()  # (3, F·H)
         self._second = (second.weight.t().contiguous(), second.bias.clone())
         self._third = third.weight.t().contiguous()
-        c, s = c[:, 0], s[:, 0]
+        c, s = torch.cos(frames[:, 2]), torch.sin(frames[:, 2])
         rotation = torch.stack([torch.stack([c, s], -1), torch.stack([-s, c], -1)], -2)  # (F, 2, 2): R(−θ)
         tail = _Tail(model, frames[:, :2].contiguous(), rotation, third.bias.clone())
         training = model.training

@@ -325,6 +325,9 @@ def goal_cost(profile: RobotProfile, h, V, h_next, V_next, u: torch.Tensor) -> t
     return l1 * u.norm(dim=-1) + l2 * clf_term + l3 * leaky(cbf, cfg.leak)
 
 
+LOSS_TERMS = ("safe", "unsafe", "descent", "clf", "residual")  # what `loss_terms` returns that the loss sums
+
+
 def loss_terms(cfg: TrainConfig, profile: RobotProfile, h, V, h_next, V_next, u, clearance,
                goal_range, nearest=None) -> dict:
     """The training loss split into its terms (tensors) plus label-accuracy diagnostics (floats).
@@ -447,7 +450,7 @@ def evaluate(learner: Learner, cfg: TrainConfig, data: StateSamples, full_grid: 
         terms = loss_terms(cfg, learner.profile, *vals, u, torch.as_tensor(data.clearance),
                            torch.as_tensor(np.linalg.norm(data.goals, axis=1)), learner.nearest(data))
     out = {k: float(v) for k, v in terms.items()}
-    out["loss"] = out["safe"] + out["unsafe"] + out["descent"] + out["clf"] + out["residual"]
+    out["loss"] = sum(out[k] for k in LOSS_TERMS)
     return out
 
 
@@ -511,7 +514,7 @@ def train(profile: RobotProfile, cfg: TrainConfig = TrainConfig(),
                                torch.as_tensor(batch.clearance), torch.as_tensor(np.linalg.norm(batch.goals, axis=1)),
                                learner.nearest(batch))
             l2 = cfg.l2_weight * l2_penalty(model)
-            loss = terms["safe"] + terms["unsafe"] + terms["descent"] + terms["clf"] + terms["residual"] + l2
+            loss = sum(terms[k] for k in LOSS_TERMS) + l2
             optimizer.zero_grad()
             loss.backward()
             optimizer.step()

@@ -44,11 +44,15 @@ class TrainingWorld:
         return a[pick, :2] + u * (a[pick, 2:] - a[pick, :2])
 
 
-def paper_worlds(profile: RobotProfile, env_seed: int) -> list[TrainingWorld]:
-    """The paper's protocol: its one static room, states anywhere inside the walls."""
-    scenario = paper_scenarios(1, env_seed, profile.world)[0]
+def paper_world(profile: RobotProfile, env_seed: int) -> TrainingWorld:
+    """The paper's benchmark room of seed `env_seed`, states anywhere inside the walls."""
     half = profile.world.room_half
-    return [TrainingWorld(scenario, np.array([[-half, -half, half, half]]))]
+    return TrainingWorld(paper_scenarios(1, env_seed, profile.world)[0], np.array([[-half, -half, half, half]]))
+
+
+def paper_worlds(profile: RobotProfile, env_seed: int) -> list[TrainingWorld]:
+    """The paper's protocol: its one static room."""
+    return [paper_world(profile, env_seed)]
 
 
 def box(cx: float, cy: float, w: float, h: float, yaw: float = 0.0) -> ObstacleSpec:
@@ -191,9 +195,7 @@ def mixed_worlds(n: int, seed: int, profile: RobotProfile) -> list[TrainingWorld
     while len(out) < n:
         kind = KINDS[len(out) % len(KINDS)]
         if kind == "paper":
-            scenario = paper_scenarios(1, int(rng.integers(2**31)), profile.world)[0]
-            half = profile.world.room_half
-            out.append(TrainingWorld(scenario, np.array([[-half, -half, half, half]])))
+            out.append(paper_world(profile, int(rng.integers(2**31))))
             continue
         obstacles, areas = {"plan": _plan, "room": _room, "open": _open}[kind](rng, profile)
         world = Worlds([Scenario(start=(0.0, 0.0, 0.0), goal=(0.0, 0.0), obstacles=obstacles)])

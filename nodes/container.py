@@ -24,7 +24,7 @@ from locus_runtime.node import die_with_parent, load_graph, node_class
 
 
 def run_process(graph, process: str, endpoint: str | None = None) -> int:
-    members = [n for n, spec in graph.nodes.items() if spec.process == process]
+    members = graph.processes_on(None).get(process) if process not in graph.nodes else None
     if not members:
         raise ConfigError(f"--process {process}: no node of the graph names it")
     host = graph.nodes[members[0]].host or None
