@@ -6,7 +6,9 @@ V(ρ, φ) = ½ r_V(V_ω(ρ̃, sin φ, cos φ))² + ρ² + ½(1 − cos φ)   (V 
 The learned parts are bounded by construction (`Bounds`), so they cannot run away outside the worlds
 they were trained in:
 - r_h squashes h's residual into (−below, above): h > 0 needs a return nearer than d_c + above, and
-  h ≤ 0 needs every return at least d_c − below away, whatever the network learned.
+  h ≤ 0 needs every return at least d_c − below away, whatever the network learned. With
+  `prior_floor` (every checkpoint trained now), the residual is also kept ≥ min(prior, 0): h ≤ 0
+  then needs every return at least d_c away, as for the prior itself.
 - ρ̃ = R·tanh(ρ/R) saturates the goal range V_ω sees beyond the training goals' reach R, and r_V
   squashes V_ω into (−v_bound, v_bound): V ≤ prior + ½·v_bound², so V grows like its prior for far goals.
 - The prior's heading term may grow with range (`Bounds.heading_gain` k: ½(1 − cos φ)(1 + kρ²)). With
@@ -82,6 +84,7 @@ class Bounds:
     goal_reach: float  # ρ beyond which V_ω sees no change (the training goals' reach)
     v_bound: float  # |V_ω| < v_bound: V − prior < ½·v_bound²
     heading_gain: float = 0.0  # k in V's prior ρ² + ½(1 − cos φ)(1 + k·ρ²); 0 is the paper's prior
+    prior_floor: bool = False  # h ≥ its prior wherever the prior ≥ 0: h ≤ 0 needs every return ≥ d_c away
 
     def __post_init__(self):
         for key in ("h_below", "h_above", "goal_reach", "v_bound"):
@@ -90,19 +93,27 @@ class Bounds:
                 raise ConfigError(f"certificate.{key}: must be a positive number, got {value}")
         if not (math.isfinite(self.heading_gain) and self.heading_gain >= 0):
             raise ConfigError(f"certificate.heading_gain: must be a number >= 0, got {self.heading_gain}")
+        if not isinstance(self.prior_floor, bool):
+            raise ConfigError(f"certificate.prior_floor: must be true or false, got {self.prior_floor!r}")
 
     @classmethod
     def for_profile(cls, profile: RobotProfile, goal_reach: float) -> "Bounds":
-        """The shipped choice: h's residual may move the boundary by a quarter of d_c either way (so
-        h > 0 needs a return nearer than 1.25·d_c, and h ≤ 0 every return beyond 0.75·d_c); V_ω up to
-        √2·reach, so that V ≤ 2× its prior at ρ ≥ reach.
+        """The shipped choice: h's residual may raise h where the nearest return is within 1.25·d_c
+        (h > 0 needs a return nearer than that), and may never lower it below its prior where a
+        return is within d_c (`prior_floor`: h ≤ 0 needs every return at least d_c away, so the
+        learned h never calls safe a scan its prior calls unsafe); V_ω up to √2·reach, so that V ≤ 2×
+        its prior at ρ ≥ reach.
+
+        Measured: with only the symmetric bound (h ≤ 0 needed every return beyond 0.75·d_c), up to
+        0.12 % of the office scans within d_c of a wall (native beams, as the robot sees them) were
+        called safe, each by a residual just below zero (−0.1 to −1.6 mm) where the prior said unsafe.
 
         Measured: an outward bound of min(d_c, d_safe − d_c) let training push h up to it between d_c
         and d_safe, where no label holds it; the robot then treated gaps narrower than 2·d_safe as walls."""
         d_c = profile.collision_margin
         return cls(h_below=0.25 * d_c, h_above=0.25 * d_c,
                    goal_reach=float(goal_reach), v_bound=math.sqrt(2.0) * float(goal_reach),
-                   heading_gain=profile.controller.clf_heading_gain)
+                   heading_gain=profile.controller.clf_heading_gain, prior_floor=True)
 
 
 def start_at_prior(cbf_head: nn.Sequential, clf_net: nn.Sequential) -> None:
@@ -159,7 +170,17 @@ class Certificates(nn.Module):
         z = torch.relu(second(z))
         code = third(z).amax(dim=1)  # n, m, 48
         nearest = (points[:, :, None, :] - motions[None, None, :, :2]).norm(dim=-1).amin(dim=1)
-        return self.h_residual(self.cbf_head(code).squeeze(-1)) - nearest + self.collision_margin
+        return self.h_value(self.cbf_head(code).squeeze(-1), nearest)
+
+    def h_value(self, raw: torch.Tensor, nearest: torch.Tensor) -> torch.Tensor:
+        """h from the head's raw output and the nearest return's distance: prior d_c − nearest plus the
+        bounded residual, which `prior_floor` keeps ≥ min(prior, 0), so h ≥ prior > 0 wherever a return
+        is nearer than d_c (continuous: the floor is 0 at the prior's boundary)."""
+        prior = self.collision_margin - nearest
+        residual = self.h_residual(raw)
+        if self.bounds is not None and self.bounds.prior_floor:
+            residual = torch.maximum(residual, prior.clamp(max=0.0))
+        return prior + residual
 
     def h_residual(self, raw: torch.Tensor) -> torch.Tensor:
         """The learned part of h, bounded (identity for an unbounded legacy checkpoint)."""

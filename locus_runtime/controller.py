@@ -116,6 +116,9 @@ class HybridController:
         self._v_squared = self.grid[None, :, 0] ** 2
         self._moving = (self.grid != 0).any(1)[None, :]  # standing still explores nothing: a deadlock
         self._driving = self.grid[None, :, 0] != 0
+        self._still = self.grid[:, 0] == 0
+        self._still_cap = np.where(self._still, 0.0, np.inf)  # min(x, cap): x clipped at 0 where v = 0
+        self._u_cost = (None, None)  # (λ1, λ1‖u‖): the config may be replaced, so keyed by λ1
 
     def cbf_violation(self, vals: CandidateValues) -> np.ndarray:
         """(B, K): h' − (1 − α_h) h; ≤ 0 where the CBF condition holds (`cbf_violation`)."""
@@ -141,6 +144,83 @@ class HybridController:
         return np.where((cbf_viol <= 0) & (band < 0) & self._moving, -energy, -np.inf)
 
     def select(self, vals: CandidateValues, state: HybridState, rng: np.random.Generator) -> tuple[Decision, HybridState]:
+        """The decision for every robot in the batch, and the robots' next state (`state` is not changed)."""
+        if len(vals.h) == 1:
+            return self._select_one(vals, state, rng)
+        return self._select_batch(vals, state, rng)
+
+    def _select_one(self, vals: CandidateValues, state: HybridState, rng: np.random.Generator
+                    ) -> tuple[Decision, HybridState]:
+        """`_select_batch` for one robot: the same arithmetic on the same numbers in the same order, and
+        the same draws, but the robot's own values as numpy scalars and branches where the batch masks
+        (half the ~50 numpy calls; a control loop decides for one robot). tests/test_fast_path.py
+        compares the two over thousands of random decisions."""
+        cfg = self.cfg
+        mode, h0, V0 = state.mode.copy(), state.h0.copy(), state.V0.copy()
+        turn, rho0 = state.turn.copy(), state.rho0.copy()
+        h, V, rho = vals.h[0], vals.V[0], vals.rho[0]  # numpy scalars: they promote as the arrays do
+        h_next, V_next = vals.h_next[0], vals.V_next[0]
+        cbf_viol = h_next - (1 - cfg.alpha_h) * h
+        if cfg.turn_in_place_safe:  # `cbf_violation`'s where(v = 0, min(x, 0), x) as one call, for float64
+            cbf_viol = (np.minimum(cbf_viol, self._still_cap) if cbf_viol.dtype == np.float64
+                        else np.where(self._still, np.minimum(cbf_viol, 0.0), cbf_viol))
+        cbf_ok_all = cbf_viol <= 0
+        feasible = cbf_ok_all.any()
+
+        if mode[0] == EXPLORATORY:
+            back = V < cfg.alpha_v * V0[0]
+            if cfg.explore_exit_range:
+                back = back | (rho < cfg.explore_exit_range * rho0[0])
+            if back:
+                mode[0] = GOAL_SEEKING
+
+        if feasible:
+            l1, l2, l3 = cfg.goal_lambdas
+            if self._u_cost[0] != l1:
+                self._u_cost = (l1, l1 * self._norm_u[0])
+            clf_viol = V_next - cfg.alpha_v * V
+            clf_term = clf_viol if cfg.clf_term == "linear" else leaky_relu(clf_viol, cfg.leak)
+            # only candidates meeting the CBF condition (x ≤ 0) are ranked, and there, for 0 ≤ leak ≤ 1,
+            # max(x, leak·x) is leak·x exactly (leak·x lies in [x, 0], and both ends are floats)
+            cbf_term = cfg.leak * cbf_viol if 0 <= cfg.leak <= 1 else leaky_relu(cbf_viol, cfg.leak)
+            cost = self._u_cost[1] + (clf_term if l2 == 1.0 else l2 * clf_term) + l3 * cbf_term  # 1·x is x
+            admissible = cbf_ok_all
+            if cfg.goal_needs_clf:
+                both = cbf_ok_all & (clf_viol <= 0)
+                if both.any():
+                    admissible = both
+            choice = np.where(admissible, cost, np.inf).argmin()
+        else:
+            choice = cbf_viol.argmin()
+        if mode[0] == GOAL_SEEKING and V_next[choice] - cfg.alpha_v * V > 0:
+            mode[0], h0[0], V0[0], rho0[0] = EXPLORATORY, h, V, rho
+            turn[:] = rng.choice([-1.0, 1.0], 1)
+
+        if mode[0] == EXPLORATORY:
+            logits = self.explore_logits(vals, cbf_viol[None], h0, turn)
+            if cfg.explore_temperature > 0:
+                logits = logits / cfg.explore_temperature + rng.gumbel(size=logits.shape)
+            choice = logits[0].argmax()
+            if not np.isfinite(logits).any():
+                if feasible:
+                    score = np.where(cbf_ok_all, -np.abs(h_next - h0[0]), -np.inf)
+                else:
+                    score = -cbf_viol
+                choice = score.argmax()
+            if cfg.explore_reanchor and not np.isfinite(np.where(self._driving, logits, -np.inf)).any():
+                h0[0] = h
+
+        at_goal = rho < cfg.stop_fraction * self.profile.goal_tolerance
+        u = self.grid[choice:choice + 1].copy()
+        if at_goal:
+            u[:] = 0.0
+        decision = Decision(u=u, index=np.array([-1 if at_goal else choice]), mode=mode.copy(),
+                            cbf_feasible=np.array([feasible]), cbf_ok=np.array([cbf_ok_all[choice] | at_goal]),
+                            switched=mode != state.mode, at_goal=np.array([at_goal]))
+        return decision, HybridState(mode, h0, V0, turn, rho0)
+
+    def _select_batch(self, vals: CandidateValues, state: HybridState, rng: np.random.Generator
+                      ) -> tuple[Decision, HybridState]:
         b = len(vals.h)
         rows = np.arange(b)
         mode, h0, V0 = state.mode.copy(), state.h0.copy(), state.V0.copy()

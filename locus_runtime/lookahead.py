@@ -6,6 +6,7 @@ over robots (B) and candidates (K) and differentiable, so training backpropagate
 """
 from __future__ import annotations
 
+import math
 import warnings
 
 import numpy as np
@@ -60,10 +61,11 @@ CHUNK = 16  # robots per encoder pass: keeps the (chunk·R·(K+1), 48) activatio
 
 class _Tail(torch.nn.Module):
     """The small, many-op end of `certificate_values`, traced: the max-pool and `cbf_head` on the
-    encoder's last layer (B, R, F·H), then h (`model.h_residual`, the nearest return) and `model.V` of
+    encoder's last layer (B, R, F·H), then h (`model.h_value` of the nearest return) and `model.V` of
     the goal seen from every frame (~50 ops: half the time traced). h and V come back stacked
     (2, B, F): one conversion to numpy. After freezing, `_single_precision_numbers` and
-    `_linear_as_addmm` rewrite the graph for fewer per-call casts; the values stay the same."""
+    `_linear_as_addmm` rewrite the graph for fewer per-call casts; the values stay the same. `_runner`
+    runs it."""
 
     def __init__(self, model, origins: torch.Tensor, rotation: torch.Tensor, last_bias: torch.Tensor):
         super().__init__()
@@ -80,7 +82,7 @@ class _Tail(torch.nn.Module):
         nearest = torch.cdist(points, self.origins, compute_mode="donot_use_mm_for_euclid_dist").amin(1)
         # the goal seen from every frame, with inverse_transform's arithmetic
         seen = ((goal.unsqueeze(1) - self.origins).unsqueeze(2) * self.rotation).sum(-1)
-        h = self.model.h_residual(raw) - nearest + self.model.collision_margin
+        h = self.model.h_value(raw, nearest)
         v = self.model.V(seen.view(-1, 2)).view(-1, self.frames)  # 2-D layers' inputs: see _linear_as_addmm
         return torch.stack([h, v])
 
@@ -113,6 +115,48 @@ def _linear_as_addmm(graph) -> None:
         node.destroy()
 
 
+def _number_minus_as_sub(graph) -> None:
+    """Each `number − x` (`rsub` of a Python number, as in `h_value`'s d_c − nearest) as `sub` of a
+    float32 constant: `rsub` wraps the number and casts it on every call. The same subtraction of the
+    same float32 numbers."""
+    for node in list(graph.nodes()):
+        if node.kind() != "aten::rsub" or node.inputsAt(1).type().kind() != "FloatType":
+            continue
+        x, number, alpha = node.inputs()
+        if number.node().kind() != "prim::Constant" or alpha.toIValue() != 1:
+            continue
+        with graph.insert_point_guard(node):
+            constant = graph.insertConstant(torch.tensor(number.toIValue(), dtype=torch.float32))
+            sub = graph.insertNode(graph.create("aten::sub", [constant, x, alpha]))
+        sub.output().setType(node.output().type())
+        node.output().replaceAllUsesWith(sub.output())
+        node.destroy()
+
+
+def _runner(frozen):
+    """The frozen tail as a function (z3, points, goal) → (2, B, F), run by TorchScript's Static Runtime:
+    the same ATen kernels (out variants, into buffers it plans and keeps between calls) with less
+    overhead per op than the graph executor (docs/performance.md). One evaluator's tail serves one
+    thread at a time, as the evaluator itself does.
+
+    Where torch has NNC's LLVM backend, Static Runtime computes tanh with a fast approximation, and h
+    and V would no longer equal `certificate_values`'. There the graph executor runs it, with its
+    optimising pass off: that pass turns the tail's float32 numbers back into Python floats, which
+    every op then wraps and casts again (~30 µs a call). The flag is per thread, and restored. The
+    same where a torch build lacks Static Runtime."""
+    if hasattr(torch._C, "_jit_to_static_module") and not torch._C._llvm_enabled():
+        return torch._C._jit_to_static_module(frozen._c)
+
+    def run(*inputs):
+        optimize = torch._C._get_graph_executor_optimize()
+        torch._C._set_graph_executor_optimize(False)
+        try:
+            return frozen(*inputs)
+        finally:
+            torch._C._set_graph_executor_optimize(optimize)
+    return run
+
+
 class CandidateEvaluator:
     """`certificate_values` for one model and one candidate set, fast at batch one: what a control loop calls.
 
@@ -123,7 +167,7 @@ class CandidateEvaluator:
       no allocation and no separate bias or copy pass over the (R·F, H) activations;
     - the encoder's last bias is added after the max-pool: max(x + b) = max(x) + b, also in floating
       point, because rounding is monotone;
-    - the pooling, `model.cbf_head`, `model.h_residual` and `model.V` run as they are, in one
+    - the pooling, `model.cbf_head`, `model.h_value` and `model.V` run as they are, in one
       TorchScript trace (`_Tail`), so whatever the model's bounds do, this does.
     The derived weights and the trace are rebuilt when the model's parameters change (training calls
     this as it learns) or its bounds do. `model` must be a `Certificates`.
@@ -169,9 +213,11 @@ class CandidateEvaluator:
         with warnings.catch_warnings(), torch.jit.optimized_execution(True):
             warnings.simplefilter("ignore", DeprecationWarning)
             example = (torch.zeros(1, 3, len(frames) * self._hidden), torch.ones(1, 3, 2), torch.ones(1, 2))
-            self._tail = torch.jit.freeze(torch.jit.trace(tail.eval(), example, check_trace=False))
-        _single_precision_numbers(self._tail.graph)
-        _linear_as_addmm(self._tail.graph)
+            frozen = torch.jit.freeze(torch.jit.trace(tail.eval(), example, check_trace=False))
+        _single_precision_numbers(frozen.graph)
+        _linear_as_addmm(frozen.graph)
+        _number_minus_as_sub(frozen.graph)
+        self._tail = _runner(frozen)
         model.train(training)  # eval() above is only what freezing asks for
         self._buffers.clear()
         self._version = self._weights_version()
@@ -202,26 +248,28 @@ class CandidateEvaluator:
         # tensor is writable and contiguous whatever the caller passed
         p = torch.from_numpy(np.array(points, dtype=np.float32))
         g = torch.from_numpy(goal.astype(np.float32))
-        threads, optimize = torch.get_num_threads(), torch._C._get_graph_executor_optimize()
-        torch.set_num_threads(1)  # see the class doc
+        threads = torch.get_num_threads()
+        if threads != 1:
+            torch.set_num_threads(1)  # see the class doc
         try:
-            with torch.inference_mode():
+            with torch._C._InferenceMode(True):  # what inference_mode() enters, without its Python layer
                 if self._version != self._weights_version():
                     self._derive()
-                # The executor's optimising pass turns the tail's float32 numbers back into Python floats,
-                # which every op then wraps and casts again (~30 µs a call); unoptimised, it runs the frozen
-                # graph as it is. The flag is per thread, and restored below.
-                torch._C._set_graph_executor_optimize(False)
                 if len(p) <= CHUNK:  # the control loop's case: no slicing, no cat
                     hv = self._tail(self._encoder(p), p, g)
                 else:
                     hv = torch.cat([self._tail(self._encoder(p[i:i + CHUNK]), p[i:i + CHUNK], g[i:i + CHUNK])
                                     for i in range(0, len(p), CHUNK)], 1)  # each (2, chunk, F): h and V
         finally:
-            torch.set_num_threads(threads)
-            torch._C._set_graph_executor_optimize(optimize)
-        h, v = hv.numpy().astype(np.float64)
-        return CandidateValues(h[:, 0], v[:, 0], h[:, 1:], v[:, 1:], np.sqrt((goal * goal).sum(-1)))
+            if threads != 1:
+                torch.set_num_threads(threads)
+        hv = hv.numpy().astype(np.float64)
+        if len(goal) == 1:  # the same IEEE operations as numpy's below, in Python floats (−1.4 % a decision)
+            x, y = goal[0].tolist()
+            rho = np.array([math.sqrt(x * x + y * y)])
+        else:
+            rho = np.sqrt((goal * goal).sum(-1))
+        return CandidateValues(hv[0, :, 0], hv[1, :, 0], hv[0, :, 1:], hv[1, :, 1:], rho)
 
 
 def evaluate_candidates(model, points: np.ndarray, goal: np.ndarray, motions: torch.Tensor) -> CandidateValues:

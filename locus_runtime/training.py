@@ -88,6 +88,10 @@ class TrainConfig:
     # near-constant +0.024 m over every scan (the unsafe labels push up, nothing pushes back between d_c and
     # d_safe), which cost goals in doorways (paper office suite: 82 % vs the prior's 93 %).
     residual_weight: float = 10.0
+    # h ≥ its prior wherever a return is nearer than d_c (`Bounds.prior_floor`). Off, the residual may call
+    # such scans safe: the previous checkpoints reached more goals that way (Burger 94 % vs 89 %), with
+    # 15 % of episodes inside d_c (README "Certificates outside the training room").
+    prior_floor: bool = True
     l2_weight: float = 1e-4
     keep_candidates: int = 4
 
@@ -111,7 +115,8 @@ def descent_reach(profile: RobotProfile, goal_reach: float) -> float:
 
 
 def certificate_bounds(profile: RobotProfile, cfg: TrainConfig) -> Bounds:
-    return Bounds.for_profile(profile, descent_reach(profile, cfg.goal_reach))
+    bounds = Bounds.for_profile(profile, descent_reach(profile, cfg.goal_reach))
+    return bounds if cfg.prior_floor else dataclasses.replace(bounds, prior_floor=False)
 
 
 # ---------------------------------------------------------------- data

@@ -25,7 +25,7 @@ import torch
 from locus_runtime.certificates import StateCertificates
 from locus_runtime.controller import cbf_violation
 from locus_runtime.dynamics import goal_in_body
-from locus_runtime.lidar import scan_points
+from locus_runtime.lidar import NATIVE_BEAMS, native_lidar, scan_points
 from locus_runtime.lookahead import CandidateEvaluator, CandidateValues, candidate_motions
 from locus_runtime.profiles import RobotProfile
 from locus_runtime.training import state_values
@@ -118,7 +118,10 @@ def calibration(model, profile: RobotProfile, samples: int = 20_000, seed: int =
     """How often h misjudges a scan, against the true clearance, beside its distance prior d_c − min‖o‖.
 
     false_unsafe: h > 0 although the true clearance is at least 2·d_c (the robot would stop or explore
-    for nothing); false_safe: h ≤ 0 although the clearance is below d_c (the dangerous error). Poses
+    for nothing); false_safe: h ≤ 0 although the clearance is below d_c (the dangerous error). Each is
+    measured on the controller's rays cast directly (the paper benchmark's sensor: a corner between
+    two rays 11° apart can hide centimetres of clearance) and, as `robot_lidar`, on the native beams
+    min-pooled to those rays (the robot's driver path). Poses
     are uniform over the free space (clearance > 0, so states inside the margin are included) of fresh
     random environments of the profile's generator, or of a named suite (`suites.py`: the free space
     reachable from each scenario's start, i.e. inside its building), headings uniform."""
@@ -144,19 +147,22 @@ def calibration(model, profile: RobotProfile, samples: int = 20_000, seed: int =
         keep = clearance > 0
         env, poses, clearance = env[keep], poses[keep], clearance[keep]
     env, poses, clearance = env[:samples], poses[:samples], clearance[:samples]
-    h, prior = np.empty(len(poses)), np.empty(len(poses))
-    for i in range(0, len(poses), BATCH):
-        sl = slice(i, i + BATCH)
-        points = scan_points(worlds, poses[sl], profile.lidar, env=env[sl])
-        with torch.inference_mode():
-            h[sl] = model.h(torch.as_tensor(points, dtype=torch.float32)).numpy()
-        prior[sl] = profile.collision_margin - np.linalg.norm(points, axis=-1).min(-1)
     d_c, blind = profile.collision_margin, profile.lidar.blind_distance()
     far, near = clearance >= 2 * d_c, (clearance < d_c) & (clearance >= blind)
 
     def rates(values: np.ndarray) -> dict:
         return {"false_unsafe": float((values[far] > 0).mean()) if far.any() else None,
                 "false_safe": float((values[near] <= 0).mean()) if near.any() else None}
+
+    def judged(sensor) -> dict:
+        h, prior = np.empty(len(poses)), np.empty(len(poses))
+        for i in range(0, len(poses), BATCH):
+            sl = slice(i, i + BATCH)
+            points = scan_points(worlds, poses[sl], profile.lidar, env=env[sl], sensor=sensor)
+            with torch.inference_mode():
+                h[sl] = model.h(torch.as_tensor(points, dtype=torch.float32)).numpy()
+            prior[sl] = d_c - np.linalg.norm(points, axis=-1).min(-1)
+        return {"learned": rates(h), "prior": rates(prior)}
 
     return {"worlds": suite or "random (the profile's generator)", "samples": int(len(poses)),
             "environments": int(n_env), "seed": int(seed + 1),
@@ -165,7 +171,11 @@ def calibration(model, profile: RobotProfile, samples: int = 20_000, seed: int =
             "definition": f"false_unsafe: h > 0 where clearance >= 2 d_c = {2 * d_c:g} m; false_safe: h <= 0 where "
                           f"{blind:g} m <= clearance < d_c = {d_c:g} m (nearer than {blind:g} m the lidar is blind: "
                           "its minimum range plus its offset); poses uniform over free space (clearance > 0)",
-            "learned": rates(h), "prior": rates(prior)}
+            **judged(None),
+            "robot_lidar": {"sensor": f"{NATIVE_BEAMS} native beams, despeckled and min-pooled to the controller's "
+                                      f"{profile.lidar.n_rays} rays (`lidar.sense_ranges`), as the robot's evaluator "
+                                      "resamples a LaserScan; no noise",
+                            **judged(native_lidar(profile.lidar))}}
 
 
 def far_goal_ratio(model, rho: float = 20.0, bearings: int = 360) -> dict:

@@ -1,4 +1,5 @@
-"""The fast candidate evaluator computes exactly the eager `certificate_values` (issue 12).
+"""The fast candidate evaluator computes exactly the eager `certificate_values` (issue 12), and the
+controller decides for one robot exactly as for a batch.
 
 h, V, h′ and V′ of `CandidateEvaluator` agree with `lookahead.evaluate_candidates` (the eager torch
 function training differentiates) within 1e-5, relative where |x| > 1, on stored scans: for the
@@ -9,6 +10,7 @@ bounds change, and at batch sizes that split into several chunks. The scans are 
 """
 from __future__ import annotations
 
+import dataclasses
 import warnings
 from pathlib import Path
 
@@ -17,6 +19,7 @@ import pytest
 import torch
 
 from conftest import with_random_residuals
+from locus_runtime import controller as ctl
 from locus_runtime import lookahead
 from locus_runtime.certificates import (Bounds, Certificates, StateCertificates, default_checkpoint, load_checkpoint,
                                         squash)
@@ -79,7 +82,8 @@ def test_shipped_checkpoints(scans, name):
                     evaluate_candidates(model, points[i:i + 1], goals[i:i + 1], motions_of(profile)))
 
 
-@pytest.mark.parametrize("bounds", [Bounds(0.05, 0.15, 20.0, 28.3), None], ids=["bounded", "unbounded"])
+@pytest.mark.parametrize("bounds", [Bounds(0.05, 0.15, 20.0, 28.3), Bounds(0.05, 0.15, 20.0, 28.3, prior_floor=True),
+                                    None], ids=["bounded", "prior_floor", "unbounded"])
 def test_random_models_in_and_beyond_the_squash(scans, bounds):
     torch.manual_seed(0)
     # residuals of order 1 against bounds of 0.05–0.15: the squash's saturated part is exercised too
@@ -187,6 +191,79 @@ def test_inputs_of_any_layout_and_the_callers_settings(scans):
         torch._C._set_graph_executor_optimize(optimize)
     evaluate(points, goals)
     assert torch._C._get_graph_executor_optimize() == optimize and torch.get_num_threads() == threads
+
+
+def test_static_runtime_and_graph_executor_tails_give_the_same_values(scans, monkeypatch):
+    """Where torch has NNC's LLVM backend the tail runs on the graph executor instead of Static Runtime
+    (whose tanh is then approximate): both give the same numbers, bit for bit, and eager's."""
+    profile = load_profile("paper")
+    model = with_random_residuals(Certificates(0.2, bounds=Bounds(0.05, 0.15, 20.0, 28.3, prior_floor=True)), 1.0)
+    points, goals = scans["paper_points"], scans["paper_goals"]
+    static = CandidateEvaluator(model, motions_of(profile))
+    static(points[:1], goals[:1])
+    assert isinstance(static._tail, torch.StaticModule) != torch._C._llvm_enabled()
+    monkeypatch.setattr(torch._C, "_llvm_enabled", lambda: True)
+    executor = CandidateEvaluator(model, motions_of(profile))
+    executor(points[:1], goals[:1])
+    assert not isinstance(executor._tail, torch.StaticModule)
+    for i in (slice(0, 1), slice(5, 6), slice(0, None)):
+        a, b = static(points[i], goals[i]), executor(points[i], goals[i])
+        for name in ("h", "V", "h_next", "V_next", "rho"):
+            assert np.array_equal(getattr(a, name), getattr(b, name)), name
+        assert_same(a, evaluate_candidates(model, points[i], goals[i], motions_of(profile)))
+
+
+def random_decision_inputs(rng, b: int, k: int):
+    """CandidateValues and a HybridState for b robots and k candidates, spread so that every branch of
+    `select` is taken: CBF-infeasible rows, CLF failing for some or all candidates, robots entering,
+    staying in and leaving exploration, and robots at the goal."""
+    h = rng.uniform(-1.0, 0.6, b)
+    h_next = h[:, None] * rng.uniform(0.4, 1.2, (b, k)) + rng.normal(0, 0.2, (b, k))
+    V = rng.uniform(0, 40, b) * (rng.random(b) < 0.95)
+    low = rng.choice([0.95, 0.985, 0.995], b)[:, None]
+    V_next = V[:, None] * rng.uniform(low, 1.03, (b, k)) + rng.normal(0, 0.02, (b, k))
+    rho = rng.uniform(0, 6, b) * (rng.random(b) < 0.95) + 0.02
+    state = ctl.HybridState(rng.integers(0, 2, b), h + rng.normal(0, 0.4, b), V * rng.uniform(0.95, 1.1, b),
+                            rng.choice([-1.0, 1.0], b), rng.uniform(0, 6, b))
+    return ctl.CandidateValues(h, V, h_next, V_next, rho), state
+
+
+@pytest.mark.parametrize("name", ["paper", "turtlebot3_burger"])
+def test_select_for_one_robot_decides_as_the_batched_path(name):
+    """`HybridController.select` at batch one (its own code path) gives exactly the batched path's
+    decision, next state and random draws, over thousands of random decisions in both modes and for
+    every rule switch, with float64 and float32 inputs."""
+    profile = load_profile(name)
+    settings = [{}, {"explore_temperature": 0.0}, {"clf_term": "leaky"},
+                {"turn_in_place_safe": False, "goal_needs_clf": False},
+                {"explore_reanchor": False, "explore_exit_range": 0.0},
+                {"explore_turn_bias": 0.5, "explore_temperature": 0.0},
+                {"goal_lambdas": (0.02, 0.5, 500.0), "leak": 0.0}, {"leak": 1.5, "clf_term": "leaky"}, {"leak": -0.2}]
+    gen = np.random.default_rng(3)
+    controller = ctl.HybridController(profile)
+    explored = 0
+    for i, change in enumerate(settings * 2):
+        controller.cfg = dataclasses.replace(profile.controller, **change)  # the config may be replaced
+        dtype = np.float32 if i >= len(settings) else np.float64
+        one, batched = np.random.default_rng(i), np.random.default_rng(i)
+        state = ctl.HybridState.initial(1)
+        for step in range(250):
+            vals, random_state = random_decision_inputs(gen, 1, len(controller.grid))
+            vals = ctl.CandidateValues(*(np.asarray(x, dtype=dtype) for x in dataclasses.astuple(vals)))
+            if step % 2:  # as if other robots' decisions had moved the state (take/put)
+                state = random_state
+            ours, our_state = controller._select_one(vals, state, one)
+            ref, ref_state = controller._select_batch(vals, state, batched)
+            for field in dataclasses.fields(ref):
+                a, b = getattr(ours, field.name), getattr(ref, field.name)
+                assert a.dtype == b.dtype and np.array_equal(a, b), (change, step, field.name)
+            for field in dataclasses.fields(ref_state):
+                a, b = getattr(our_state, field.name), getattr(ref_state, field.name)
+                assert a.dtype == b.dtype and np.array_equal(a, b), (change, step, field.name)
+            explored += int(state.mode[0] == ctl.EXPLORATORY)
+            state = our_state
+        assert one.bit_generator.state == batched.bit_generator.state
+    assert 0.2 < explored / (250 * 2 * len(settings)) < 0.8  # both modes, often
 
 
 def test_refuses_a_model_it_cannot_fold():

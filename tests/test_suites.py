@@ -55,6 +55,9 @@ def test_calibration_counts_misjudged_scans_and_the_prior_never_calls_a_clear_sc
     # nearer than range_min + mount offset (0.152 m) the LDS-01 may see nothing: those states are counted, not judged
     assert out["states_blind"] > 0 and "blind" in out["definition"]
     assert out["learned"] == pytest.approx(out["prior"], abs=0.02)  # an untrained net is (almost) its prior
+    robot = out["robot_lidar"]  # 360 beams min-pooled to the 32 rays: a ray sees the nearest of its sector
+    assert robot["prior"]["false_unsafe"] == 0.0 and "min-pooled" in robot["sensor"]
+    assert robot["prior"]["false_safe"] <= out["prior"]["false_safe"]
 
 
 def test_eval_runs_the_office_suite_and_says_so(tmp_path):

@@ -1,5 +1,6 @@
 """Training: loss pieces match the controller, a tiny run learns, checkpoints round-trip and refuse
 the wrong profile, and the shipped checkpoints load for their profiles."""
+import dataclasses
 import json
 
 import numpy as np
@@ -133,7 +134,8 @@ def test_training_reduces_the_loss_from_a_bad_start():
     bad = Certificates(PAPER.collision_margin)
     with torch.no_grad():  # h pushed toward its lower bound (−0.05): states just inside d_c are called safe
         bad.cbf_head[-1].bias.fill_(-0.04)
-    result = train(PAPER, TINY, init=bad)
+    result = train(PAPER, dataclasses.replace(TINY, prior_floor=False), init=bad)  # the floor would forbid that
+    assert result.model.bounds.prior_floor is False
     first, last = result.history[0], result.history[-1]
     assert len(result.history) == TINY.epochs
     assert last["train_loss"] < 0.5 * first["train_loss"]
@@ -200,6 +202,7 @@ def test_shipped_checkpoints_load_for_their_profiles(profile, kind):
     assert isinstance(model, StateCertificates if kind == "state_cbf" else Certificates)
     if kind == "locus":  # trained in the random worlds, bounded
         assert meta["worlds"] == "mixed" and model.bounds is not None and "--worlds mixed" in meta["command"]
+        assert model.bounds.prior_floor and "--no-prior-floor" not in meta["command"]
     assert (path.parent / f"{kind}_metrics.json").is_file()
 
 
@@ -211,14 +214,18 @@ def _wild(model):
     return model
 
 
+@pytest.mark.parametrize("prior_floor", [True, False], ids=["floor", "no_floor"])
 @pytest.mark.parametrize("profile_name", ["paper", "turtlebot3_burger", "turtlebot3_waffle_pi"])
-def test_bounded_h_never_calls_a_clear_scan_unsafe_nor_a_blocked_one_safe(profile_name):
+def test_bounded_h_never_calls_a_clear_scan_unsafe_nor_a_blocked_one_safe(profile_name, prior_floor):
+    """Whatever the weights: h < 0 when every return lies beyond d_c + h_above; h > 0 when one lies
+    inside d_c (with the prior floor, every shipped checkpoint) or inside d_c − h_below (without)."""
     from locus_runtime.certificates import Bounds  # noqa: PLC0415
 
     profile = load_profile(profile_name)
-    bounds = Bounds.for_profile(profile, 20.0)
+    bounds = dataclasses.replace(Bounds.for_profile(profile, 20.0), prior_floor=prior_floor)
     d_c = profile.collision_margin
     assert bounds.h_above <= min(d_c, profile.safe_distance - d_c)
+    blocked = d_c if prior_floor else d_c - bounds.h_below
     rng = np.random.default_rng(0)
     for seed in range(5):
         torch.manual_seed(seed)
@@ -226,11 +233,17 @@ def test_bounded_h_never_calls_a_clear_scan_unsafe_nor_a_blocked_one_safe(profil
         bearings = rng.uniform(-np.pi, np.pi, (256, 32))
         far = d_c + bounds.h_above + 1e-3 + rng.exponential(1.0, (256, 32))  # every return beyond d_c + bound
         near = far.copy()
-        near[:, 0] = rng.uniform(0, d_c - bounds.h_below - 1e-3, 256)  # one return inside d_c − bound
+        near[:, 0] = rng.uniform(0, blocked - 1e-3, 256)  # one return inside the blocked distance
         with torch.no_grad():
             h_far = model.h(torch.as_tensor(np.stack([far * np.cos(bearings), far * np.sin(bearings)], -1)).float())
             h_near = model.h(torch.as_tensor(np.stack([near * np.cos(bearings), near * np.sin(bearings)], -1)).float())
         assert (h_far < 0).all() and (h_near > 0).all()
+    if prior_floor:  # continuous at the boundary: a nearest return δ beyond d_c gives h ≥ 2·prior = −2δ
+        edge = far.copy()
+        edge[:, 0] = d_c + 1e-3
+        with torch.no_grad():
+            h_edge = model.h(torch.as_tensor(np.stack([edge * np.cos(bearings), edge * np.sin(bearings)], -1)).float())
+        assert (h_edge >= -2e-3 - 1e-5).all()
 
 
 def test_bounded_v_grows_like_its_prior_for_far_goals():

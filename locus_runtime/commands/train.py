@@ -52,6 +52,8 @@ def train(
     n_worlds: int = typer.Option(256, min=1, help="training worlds with --worlds mixed"),
     learn_v: bool = typer.Option(False, help="learn V's residual V_ω too (default: V stays at its prior ρ² + "
                                  "½(1 − cos φ), which reached more goals in our measurements)"),
+    prior_floor: bool = typer.Option(True, help="keep h at least its distance prior wherever a return is nearer "
+                                     "than d_c (--no-prior-floor: the residual may call such scans safe)"),
     threads: int = typer.Option(1, min=1, help="torch CPU threads"),
 ) -> None:
     """Train certificates in random training worlds (or the paper's one room) and write checkpoint, metrics and loss plot."""
@@ -71,11 +73,12 @@ def train(
     if worlds not in ("mixed", "paper"):
         raise typer.BadParameter(f"--worlds must be mixed or paper, got {worlds!r}")
     cfg = TrainConfig(kind=kind, worlds=worlds, n_worlds=n_worlds, epochs=epochs, samples=samples, seed=seed,
-                      env_seed=env_seed, learn_v=learn_v)
+                      env_seed=env_seed, learn_v=learn_v, prior_floor=prior_floor)
     command = shlex.join(["locus", "train", "--profile", profile, "--out", str(out), "--epochs", str(epochs),
                           "--samples", str(samples), "--seed", str(seed), "--kind", kind, "--worlds", worlds]
                          + (["--n-worlds", str(n_worlds)] if worlds == "mixed" else [])
                          + (["--learn-v"] if learn_v else [])
+                         + ([] if prior_floor else ["--no-prior-floor"])
                          + (["--env-seed", str(env_seed)] if env_seed != TRAIN_ENV_SEED else []))
 
     columns = (TextColumn("[bold]train {task.fields[what]}"), BarColumn(), TextColumn("epoch {task.completed}/{task.total}"),
@@ -160,8 +163,9 @@ def verify(
         ratio = result["far_goal_V_over_prior"]
         typer.echo(f"  V / prior at ρ = {ratio['rho']:g} m: {ratio['min']:.3g} … {ratio['max']:.3g}")
     for worlds, cal in result.get("calibration", {}).items():
-        for name in ("learned", "prior"):
-            rate = {k: "n/a" if v is None else f"{v:.2%}" for k, v in cal[name].items()}
-            typer.echo(f"  {worlds} worlds, h {name:7s}: false-unsafe {rate['false_unsafe']} of {cal['states_far']} "
-                       f"states with clearance >= 2 d_c; false-safe {rate['false_safe']} of {cal['states_near']} "
-                       "with clearance < d_c")
+        for lidar, rates in (("rays", cal), ("robot lidar", cal["robot_lidar"])):
+            for name in ("learned", "prior"):
+                rate = {k: "n/a" if v is None else f"{v:.2%}" for k, v in rates[name].items()}
+                typer.echo(f"  {worlds} worlds, {lidar:11s}, h {name:7s}: false-unsafe {rate['false_unsafe']} of "
+                           f"{cal['states_far']} states with clearance >= 2 d_c; false-safe {rate['false_safe']} of "
+                           f"{cal['states_near']} with clearance < d_c")
