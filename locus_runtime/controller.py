@@ -14,8 +14,9 @@ zero where the CBF condition fails or |h' − h_0| ≥ ε_h; back to goal-seekin
 Rules added to the paper's (each a `ControllerConfig` switch, measured there): goal-seeking prefers
 candidates meeting both conditions (`goal_needs_clf`), turns in place meet the CBF condition
 (`turn_in_place_safe`), the band re-centres when exploration has drifted out of it
-(`explore_reanchor`), and exploration also ends once the goal is nearer than at entry
-(`explore_exit_range`).
+(`explore_reanchor`), exploration also ends once the goal is nearer than at entry
+(`explore_exit_range`), and it follows a level set a little beyond d_c (`explore_level_weight`,
+`explore_level_offset`; the TurtleBots).
 """
 from __future__ import annotations
 
@@ -139,6 +140,9 @@ class HybridController:
         w = self._omega_frac
         energy = (l1 * leaky_relu(cbf_viol, self.cfg.leak) + l2 * leaky_relu(band, self.cfg.leak)
                   + l3 * self._v_squared + self.cfg.explore_turn_penalty * w**2)
+        if self.cfg.explore_level_weight:  # follow h_0's level set, at least explore_level_offset beyond d_c
+            level = np.minimum(h0, -self.cfg.explore_level_offset)[:, None]
+            energy = energy + self.cfg.explore_level_weight * np.abs(vals.h_next - level)
         if turn is not None:
             energy = energy - self.cfg.explore_turn_bias * turn[:, None] * w
         return np.where((cbf_viol <= 0) & (band < 0) & self._moving, -energy, -np.inf)

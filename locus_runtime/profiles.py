@@ -128,6 +128,17 @@ class ControllerConfig:
     # V < α_V V_0 alone rarely holds while following an obstacle: V's heading term grows with ρ and the
     # robot faces along the obstacle, not at the goal.
     explore_exit_range: float = 0.99
+    # λ5 |h' − h*| in the exploratory energy, h* = min(h_0, −explore_level_offset): follow the level set
+    # the robot began exploring on, but at least explore_level_offset (h units ≈ metres of clearance)
+    # beyond d_c (0: the paper, where only the band's edge ties the robot to h_0). Inside the band nothing
+    # else holds the argmax to the level set: with a speed preference and a turn bias it drove
+    # full-speed circles of radius v/ω that never left the spot where exploration began, nearest the
+    # goal. And exploration begins at h ≈ 0 (goal-seeking creeps up to the boundary), so following h_0
+    # itself hugs d_c. λ5 must outweigh the speed preference's step between two speeds (~50 here).
+    # TurtleBots, seeds 7 and 3 (tuning, not the evaluation seed): Burger 87 → 98 %, office 38 → 88 %;
+    # Waffle Pi 98 → 99 %, office 46 → 74 %; paper (not used there) 99.3 → 98.0 %.
+    explore_level_weight: float = 0.0
+    explore_level_offset: float = 0.0
 
     def grid(self, v_min: float, v_max: float, omega_max: float) -> np.ndarray:
         """Candidate inputs (K, 2): n_v speeds x (n_omega + zero) turn rates, de-duplicated."""
@@ -163,6 +174,9 @@ class RobotProfile:
             raise ConfigError("v_max: must exceed v_min >= 0 (the unicycle drives forward)")
         if not 0 <= self.controller.explore_exit_range < 1:
             raise ConfigError("controller.explore_exit_range: must be in [0, 1) (0 = off)")
+        for key in ("explore_level_weight", "explore_level_offset"):
+            if not (math.isfinite(getattr(self.controller, key)) and getattr(self.controller, key) >= 0):
+                raise ConfigError(f"controller.{key}: must be a number >= 0 (0 = off)")
         if self.controller.explore_temperature < 0:
             raise ConfigError("controller.explore_temperature: must be >= 0 (0 = argmax)")
         if self.omega_max <= 0:

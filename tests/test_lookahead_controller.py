@@ -202,7 +202,8 @@ def test_goal_seeking_keeps_a_clf_satisfying_input_the_penalty_would_pass_over(p
 def test_exploration_band_recentres_when_the_robot_has_drifted_out_of_it(turtlebot):
     """Every moving candidate leaves the ε_h band around h_0: the band moves to the current h, and the
     next decision drives along the new level set instead of turning on the spot for good."""
-    ctl = with_settings(HybridController(turtlebot), explore_reanchor=True)
+    # the level term off: it would prefer the turn that keeps h on its level to these driving candidates
+    ctl = with_settings(HybridController(turtlebot), explore_reanchor=True, explore_level_weight=0.0)
     grid, eps = ctl.grid, turtlebot.controller.eps_h
     k = len(grid)
     h0, h = -0.01, -0.01 - eps  # at the band's lower edge
@@ -223,7 +224,7 @@ def test_exploration_band_recentres_when_the_robot_has_drifted_out_of_it(turtleb
     dec, state = ctl.select(vals, state, rng)
     assert dec.u[0, 0] == 0 and state.h0[0] == h
     assert ctl.select(vals, state, rng)[0].u[0, 0] > 0
-    fixed = with_settings(HybridController(turtlebot), explore_reanchor=False)
+    fixed = with_settings(HybridController(turtlebot), explore_reanchor=False, explore_level_weight=0.0)
     state = HybridState(np.array([EXPLORATORY]), np.array([h0]), np.array([2.0]), np.array([1.0]), np.array([1.5]))
     for _ in range(3):
         dec, state = fixed.select(vals, state, rng)
@@ -242,6 +243,33 @@ def test_exploration_ends_once_the_goal_is_nearer_than_at_entry(paper, rho, back
     assert (dec.mode[0] == GOAL_SEEKING) == back
     dec, _ = with_settings(ctl, explore_exit_range=0.0).select(vals, state, np.random.default_rng(0))
     assert dec.mode[0] == EXPLORATORY  # V = 3 > α_V V_0: the paper's rule alone keeps exploring
+
+
+@pytest.mark.parametrize("robots", [1, 2])
+@pytest.mark.parametrize("h0, h, level", [(-0.01, -0.05, -0.1), (-0.3, -0.28, -0.3)])
+def test_exploration_follows_a_level_set_beyond_d_c(turtlebot, robots, h0, h, level):
+    """With the level term, exploration takes the full-speed candidate whose h' is nearest
+    min(h_0, −offset); the paper's energy, indifferent inside the band, takes the turn bias's sharpest
+    full-speed turn (a circle of radius v/ω)."""
+    assert turtlebot.controller.explore_level_weight > 0 and turtlebot.controller.explore_level_offset == 0.1
+    ctl = HybridController(turtlebot)
+    grid = ctl.grid
+    k = len(grid)
+    fast = grid[:, 0] == grid[:, 0].max()
+    along = int(np.flatnonzero(fast & (grid[:, 1] == 0))[0])
+    h_next = np.full((robots, k), h - 0.005)  # every candidate meets the CBF condition and stays in the band
+    h_next[:, along] = level  # driving straight keeps the level set
+    vals = CandidateValues(h=np.full(robots, h), V=np.full(robots, 3.0), h_next=h_next,
+                           V_next=np.full((robots, k), 4.0), rho=np.full(robots, 2.0))
+
+    def exploring():
+        return HybridState(np.full(robots, EXPLORATORY), np.full(robots, h0), np.full(robots, 2.0),
+                           np.ones(robots), np.full(robots, 1.5))
+    dec, _ = ctl.select(vals, exploring(), np.random.default_rng(0))
+    assert (dec.index == along).all() and (dec.mode == EXPLORATORY).all()
+    paper_rule = with_settings(HybridController(turtlebot), explore_level_weight=0.0)
+    dec, _ = paper_rule.select(vals, exploring(), np.random.default_rng(0))
+    assert (dec.u[:, 0] == grid[:, 0].max()).all() and (dec.u[:, 1] == grid[:, 1].max()).all()
 
 
 def test_entering_exploration_records_the_goal_range(paper):
@@ -266,4 +294,19 @@ def test_a_profile_with_a_bad_explore_exit_range_fails_at_load_naming_the_key(tm
     path = tmp_path / "bad.yaml"
     path.write_text(yaml.safe_dump(data))
     with pytest.raises(ConfigError, match="controller.explore_exit_range"):
+        load_profile(path)
+
+
+@pytest.mark.parametrize("key", ["explore_level_weight", "explore_level_offset"])
+def test_a_negative_level_term_fails_at_load_naming_the_key(tmp_path, key):
+    import yaml  # noqa: PLC0415
+
+    from locus_runtime.config import ConfigError, find_config  # noqa: PLC0415
+    from locus_runtime.profiles import load_profile  # noqa: PLC0415
+
+    data = yaml.safe_load(find_config("robots/turtlebot3_burger.yaml").read_text())
+    data["controller"][key] = -1.0
+    path = tmp_path / "bad.yaml"
+    path.write_text(yaml.safe_dump(data))
+    with pytest.raises(ConfigError, match=f"controller.{key}"):
         load_profile(path)

@@ -58,3 +58,10 @@ controller:
   explore_turn_penalty: 0.0
   explore_turn_bias: 0.1
   explore_temperature: 0.0
+  # Follow the level set exploration began on, but at least 0.1 (h: metres of clearance) beyond d_c:
+  # lambda5 |h' - min(h_0, -0.1)|. Without it the argmax drove full-speed circles inside the band at the
+  # spot where it began (nearest the goal), and following h_0 itself (~0: goal-seeking creeps up to the
+  # boundary) hugs d_c. Seeds 7 and 3: Burger 87 -> 98 %, its office suite 38 -> 88 %; Waffle Pi
+  # 98 -> 99 %, office 46 -> 74 %. lambda5 = 30 does nothing: it must outweigh lambda3's step between speeds.
+  explore_level_weight: 300.0
+  explore_level_offset: 0.1
