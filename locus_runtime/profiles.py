@@ -108,9 +108,9 @@ class ControllerConfig:
     # centimetres off the ground truth that judges arrival: stopping right at the tolerance could
     # leave the robot just outside it for good.
     stop_fraction: float = 0.5
-    # Four rules of this implementation, not the paper's (README "Differences from the paper", row 8);
-    # False / 0 gives the paper's controller. Measured on 300 random worlds (seed 7), none against all
-    # four: paper 97.7 → 99.7 % goal, Burger 69.7 → 90.7 %, Waffle Pi 87.0 → 98.0 % (argmax exploration).
+    # Rules of this implementation, not the paper's (README "Differences from the paper", rows 14–18);
+    # False / 0 gives the paper's controller. Measured with the shipped checkpoints on 300 random worlds
+    # (seed 7), none against all: paper 96.7 → 99.3 % goal, Burger 71.7 → 98.0 %, Waffle Pi 87.7 → 99.3 %.
     # Goal-seeking ranks only the candidates that satisfy the CBF and the CLF condition when any does:
     # the penalty argmin alone can pick a slow input that fails the CLF (λ1‖u‖ outbids a small V
     # decrease, e.g. facing away from a goal 0.4 m off) and then explores with a goal-reaching input at hand.
