@@ -97,7 +97,7 @@ class Bounds:
             raise ConfigError(f"certificate.prior_floor: must be true or false, got {self.prior_floor!r}")
 
     @classmethod
-    def for_profile(cls, profile: RobotProfile, goal_reach: float) -> "Bounds":
+    def for_profile(cls, profile: RobotProfile, goal_reach: float, prior_floor: bool = True) -> "Bounds":
         """The shipped choice: h's residual may raise h where the nearest return is within 1.25·d_c
         (h > 0 needs a return nearer than that), and may never lower it below its prior where a
         return is within d_c (`prior_floor`: h ≤ 0 needs every return at least d_c away, so the
@@ -113,7 +113,7 @@ class Bounds:
         d_c = profile.collision_margin
         return cls(h_below=0.25 * d_c, h_above=0.25 * d_c,
                    goal_reach=float(goal_reach), v_bound=math.sqrt(2.0) * float(goal_reach),
-                   heading_gain=profile.controller.clf_heading_gain, prior_floor=True)
+                   heading_gain=profile.controller.clf_heading_gain, prior_floor=prior_floor)
 
 
 def start_at_prior(cbf_head: nn.Sequential, clf_net: nn.Sequential) -> None:

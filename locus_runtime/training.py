@@ -115,8 +115,7 @@ def descent_reach(profile: RobotProfile, goal_reach: float) -> float:
 
 
 def certificate_bounds(profile: RobotProfile, cfg: TrainConfig) -> Bounds:
-    bounds = Bounds.for_profile(profile, descent_reach(profile, cfg.goal_reach))
-    return bounds if cfg.prior_floor else dataclasses.replace(bounds, prior_floor=False)
+    return Bounds.for_profile(profile, descent_reach(profile, cfg.goal_reach), prior_floor=cfg.prior_floor)
 
 
 # ---------------------------------------------------------------- data
