@@ -21,6 +21,7 @@ import numpy as np
 
 from locus_runtime import messages as m
 from locus_runtime.certificates import default_checkpoint, load_checkpoint
+from locus_runtime.command_filter import STAMP_TOL_S
 from locus_runtime.config import ConfigError
 from locus_runtime.lidar import ranges_to_points
 from locus_runtime.lookahead import CandidateEvaluator, candidate_motions
@@ -81,6 +82,8 @@ class CertificateEvaluator(Node):
         self.goal_t = -math.inf
         self.goals = deque(maxlen=8)  # recent (stamp, goal): a stale scan takes the newest odometry covers
         self.last_eval_t = -math.inf
+        self.last_stale = False
+        self.late_scans = 0  # fresh scans whose instant a stale re-use had already been decided for
         self.sync_timer: threading.Timer | None = None
         self.pub = self.publisher("certificates")
         self.subscribe("scan", self.on_scan)
@@ -144,13 +147,22 @@ class CertificateEvaluator(Node):
 
     def evaluate(self, fresh: bool, points: np.ndarray | None = None, goal: np.ndarray | None = None) -> None:
         """Certificates of `points` with `goal` (default: the latest scan and goal, as received)."""
+        stamp = self.scan_t if fresh else self.clock.now()
+        self.pending = False
+        if fresh and self.last_stale and abs(stamp - self.last_eval_t) <= STAMP_TOL_S:
+            # A stalled process ran its stale tick before this scan's handler (sim time: same instant).
+            # The supervisor has decided for this stamp; a second certificate with it would leave the
+            # motor bridge's guard and `locus check` unable to tell which one a command was chosen on.
+            self.late_scans += 1
+            if self.late_scans == 1:
+                self.log("late_scan_skipped", level="warn", stamp=stamp,
+                         reason="a stale re-use was already decided for this instant")
+            return
         points = self.points if points is None else points
         goal = self.goal if goal is None else goal
         start = time.perf_counter()
         vals = self.evaluate_fn(points[None], goal[None])
-        stamp = self.scan_t if fresh else self.clock.now()
-        self.pending = False
-        self.last_eval_t = stamp
+        self.last_eval_t, self.last_stale = stamp, not fresh
         msg = m.make("locus_msgs/msg/CertificateState", stamp, "base_link",
                      h=float(vals.h[0]), v=float(vals.V[0]), goal_range=float(vals.rho[0]),
                      goal_bearing=float(math.atan2(goal[1], goal[0])),
@@ -166,6 +178,8 @@ class CertificateEvaluator(Node):
             self.sync_timer.cancel()
         if getattr(self, "withheld_scans", 0):
             self.log("stale_scan_withheld_total", level="warn", scans=self.withheld_scans)
+        if getattr(self, "late_scans", 0):
+            self.log("late_scan_skipped_total", level="warn", scans=self.late_scans)
 
 
 NODE = CertificateEvaluator

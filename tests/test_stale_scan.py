@@ -122,9 +122,9 @@ def test_scan_pose_time_is_mid_sweep_and_reuse_scan_pairs_the_scan_with_a_covere
 
 # ---- the certificate evaluator node ----
 
-def certificate_evaluator(tmp_path: Path, endpoint: str) -> tuple[subprocess.Popen, Path]:
-    graph = {"robot": "stale", "profile": "turtlebot3_burger", "use_sim_time": False,
-             "nodes": {"certificate_evaluator": {"params": {"stale_grace_s": 0.01, "max_scan_age_s": 1.0}}}}
+def certificate_evaluator(tmp_path: Path, endpoint: str, sim_time: bool = False, **params) -> tuple[subprocess.Popen, Path]:
+    graph = {"robot": "stale", "profile": "turtlebot3_burger", "use_sim_time": sim_time,
+             "nodes": {"certificate_evaluator": {"params": {"stale_grace_s": 0.01, "max_scan_age_s": 1.0, **params}}}}
     path = tmp_path / "graph.yaml"
     path.write_text(yaml.safe_dump(graph))
     log = tmp_path / "evaluator.log"
@@ -207,6 +207,57 @@ def test_evaluator_reuses_a_scan_in_the_frame_odometry_moved_to(router, tmp_path
     # scan 2 for sure; scan 1 too if a re-use fell due before the node had handled its odometry
     assert total and 1 <= total[0]["scans"] <= 2
     assert proc.returncode == 0
+
+
+@pytest.mark.timeout(120)
+def test_a_scan_arriving_after_its_instant_was_decided_is_not_evaluated_twice(router, tmp_path):
+    """Sim time, a stalled evaluator: its stale tick at t = 0.2 s runs before the handler of the scan
+    stamped 0.2 s. Two certificates with one stamp would leave the motor bridge's guard and `locus check`
+    pairing a command with the wrong one (seen under load: a false CBF rejection stopped the robot)."""
+    ranges = cast_ranges(closed_room(), POSE_A[None], BURGER.lidar)[0]
+    proc, log = certificate_evaluator(tmp_path, router, sim_time=True, compensate_stale=False)
+    certs, lock = [], threading.Lock()
+    try:
+        with Bus("stale", router) as bus:
+            def on_cert(raw):
+                with lock:
+                    certs.append(raw.decode("locus_msgs/msg/CertificateState"))
+
+            bus.subscribe("certificates", on_cert)
+            pubs = {t: bus.publisher(t, block=True) for t in ("clock", "goal_relative", "scan")}
+            pubs["clock"].put(m.clock(0.0))  # the node starts ticking on the first clock sample
+            deadline = time.monotonic() + 90
+            while "certificate_evaluator" not in bus.alive_nodes(0.5):
+                assert proc.poll() is None and time.monotonic() < deadline, log.read_text()
+            assert all(p.wait_matched(10.0) for p in pubs.values())
+
+            def certificate(stamp, stale, timeout=5.0):
+                end = time.monotonic() + timeout
+                while time.monotonic() < end:
+                    with lock:
+                        hit = [c for c in certs if c.stale_scan == stale and abs(m.stamp_seconds(c.header.stamp) - stamp) < 1e-6]
+                    if hit:
+                        return hit[0]
+                    time.sleep(0.01)
+                return None
+
+            pubs["goal_relative"].put(m.make("locus_msgs/msg/GoalRelative", 0.0, "base_link", x=2.0, y=0.0, range=2.0,
+                                             bearing=0.0, goal_x=2.0, goal_y=0.0))
+            pubs["scan"].put(m.laser_scan(0.0, ranges, BURGER.lidar))
+            assert certificate(0.0, stale=False) is not None, log.read_text()
+            pubs["clock"].put(m.clock(0.2))  # the scan due at 0.1 s never came: re-used at 0.2 s
+            assert certificate(0.2, stale=True) is not None, log.read_text()
+            pubs["scan"].put(m.laser_scan(0.2, ranges, BURGER.lidar))  # the scan of 0.2 s, late
+            pubs["clock"].put(m.clock(0.3))
+            pubs["scan"].put(m.laser_scan(0.3, ranges, BURGER.lidar))
+            assert certificate(0.3, stale=False) is not None, log.read_text()
+            with lock:
+                stamps = [round(m.stamp_seconds(c.header.stamp), 6) for c in certs]
+            assert stamps.count(0.2) == 1, stamps
+    finally:
+        proc.terminate()
+        proc.wait(timeout=20)
+    assert log.read_text().count('"event": "late_scan_skipped"') == 1
 
 
 # ---- the benchmark's slow lidar ----
