@@ -7,8 +7,9 @@ The learned parts are bounded by construction (`Bounds`), so they cannot run awa
 they were trained in:
 - r_h squashes h's residual into (−below, above): h > 0 needs a return nearer than d_c + above, and
   h ≤ 0 needs every return at least d_c − below away, whatever the network learned. With
-  `prior_floor` (every checkpoint trained now), the residual is also kept ≥ min(prior, 0): h ≤ 0
-  then needs every return at least d_c away, as for the prior itself.
+  `prior_floor` (every checkpoint trained now), the residual is also kept ≥ min(prior + m, 0) + m,
+  m = `floor_margin`: h ≤ 0 then needs every return at least d_c + m away. m covers the rays'
+  angular gaps: a corner between two rays is nearer than either return.
 - ρ̃ = R·tanh(ρ/R) saturates the goal range V_ω sees beyond the training goals' reach R, and r_V
   squashes V_ω into (−v_bound, v_bound): V ≤ prior + ½·v_bound², so V grows like its prior for far goals.
 - The prior's heading term may grow with range (`Bounds.heading_gain` k: ½(1 − cos φ)(1 + kρ²)). With
@@ -35,6 +36,7 @@ from locus_runtime.config import ConfigError
 from locus_runtime.profiles import RobotProfile
 
 HIDDEN = 48
+FLOOR_FRACTION = 0.15  # Bounds.for_profile: h > 0 wherever a return is within 1.15·d_c
 CHECKPOINT_DIR = Path(__file__).resolve().parent / "checkpoints"
 
 
@@ -84,7 +86,8 @@ class Bounds:
     goal_reach: float  # ρ beyond which V_ω sees no change (the training goals' reach)
     v_bound: float  # |V_ω| < v_bound: V − prior < ½·v_bound²
     heading_gain: float = 0.0  # k in V's prior ρ² + ½(1 − cos φ)(1 + k·ρ²); 0 is the paper's prior
-    prior_floor: bool = False  # h ≥ its prior wherever the prior ≥ 0: h ≤ 0 needs every return ≥ d_c away
+    prior_floor: bool = False  # h ≥ prior + floor_margin wherever a return is within d_c + floor_margin
+    floor_margin: float = 0.0  # m: with prior_floor, h ≤ 0 needs every return ≥ d_c + m away
 
     def __post_init__(self):
         for key in ("h_below", "h_above", "goal_reach", "v_bound"):
@@ -95,14 +98,27 @@ class Bounds:
             raise ConfigError(f"certificate.heading_gain: must be a number >= 0, got {self.heading_gain}")
         if not isinstance(self.prior_floor, bool):
             raise ConfigError(f"certificate.prior_floor: must be true or false, got {self.prior_floor!r}")
+        if not (math.isfinite(self.floor_margin) and 0 <= self.floor_margin < self.h_above):
+            raise ConfigError(f"certificate.floor_margin: must be in [0, h_above = {self.h_above:g}), "
+                              f"got {self.floor_margin}")
+        if self.floor_margin > 0 and not self.prior_floor:
+            raise ConfigError("certificate.floor_margin: needs prior_floor")
 
     @classmethod
-    def for_profile(cls, profile: RobotProfile, goal_reach: float, prior_floor: bool = True) -> "Bounds":
+    def for_profile(cls, profile: RobotProfile, goal_reach: float, prior_floor: bool = True,
+                    floor_fraction: float = FLOOR_FRACTION) -> "Bounds":
         """The shipped choice: h's residual may raise h where the nearest return is within 1.25·d_c
-        (h > 0 needs a return nearer than that), and may never lower it below its prior where a
-        return is within d_c (`prior_floor`: h ≤ 0 needs every return at least d_c away, so the
+        (h > 0 needs a return nearer than that), and keeps h > 0 wherever a return is within
+        (1 + floor_fraction)·d_c (`prior_floor`: h ≤ 0 needs every return at least that far, so the
         learned h never calls safe a scan its prior calls unsafe); V_ω up to √2·reach, so that V ≤ 2×
         its prior at ρ ≥ reach.
+
+        `floor_fraction`: a right-angled corner midway between two of 32 rays
+        (11.25° apart) lies 1/(cos 5.6° − sin 5.6°) = 1.115× nearer than the two returns beside it,
+        and a lidar behind the centre (the Waffle Pi's, 6.4 cm) adds to that; 0.15 covers both.
+        Measured with 0 (h ≤ 0 needed every return beyond d_c): 0.02–0.34 % of the scans within
+        d_c of an obstacle, cast on those 32 rays, were called safe, their returns 9–13 % farther
+        than the obstacle.
 
         Measured: with only the symmetric bound (h ≤ 0 needed every return beyond 0.75·d_c), up to
         0.12 % of the office scans within d_c of a wall (native beams, as the robot sees them) were
@@ -113,7 +129,8 @@ class Bounds:
         d_c = profile.collision_margin
         return cls(h_below=0.25 * d_c, h_above=0.25 * d_c,
                    goal_reach=float(goal_reach), v_bound=math.sqrt(2.0) * float(goal_reach),
-                   heading_gain=profile.controller.clf_heading_gain, prior_floor=prior_floor)
+                   heading_gain=profile.controller.clf_heading_gain, prior_floor=prior_floor,
+                   floor_margin=floor_fraction * d_c if prior_floor else 0.0)
 
 
 def start_at_prior(cbf_head: nn.Sequential, clf_net: nn.Sequential) -> None:
@@ -174,12 +191,13 @@ class Certificates(nn.Module):
 
     def h_value(self, raw: torch.Tensor, nearest: torch.Tensor) -> torch.Tensor:
         """h from the head's raw output and the nearest return's distance: prior d_c − nearest plus the
-        bounded residual, which `prior_floor` keeps ≥ min(prior, 0), so h ≥ prior > 0 wherever a return
-        is nearer than d_c (continuous: the floor is 0 at the prior's boundary)."""
+        bounded residual, which `prior_floor` keeps ≥ min(prior + m, 0) + m (m: `floor_margin`), so
+        h ≥ prior + m > 0 wherever a return is nearer than d_c + m (continuous: h's floor is 0 there)."""
         prior = self.collision_margin - nearest
         residual = self.h_residual(raw)
         if self.bounds is not None and self.bounds.prior_floor:
-            residual = torch.maximum(residual, prior.clamp(max=0.0))
+            m = self.bounds.floor_margin
+            residual = torch.maximum(residual, (prior + m).clamp(max=0.0) + m)
         return prior + residual
 
     def h_residual(self, raw: torch.Tensor) -> torch.Tensor:

@@ -110,7 +110,7 @@ class ControllerConfig:
     stop_fraction: float = 0.5
     # Rules of this implementation, not the paper's (README "Differences from the paper", rows 14–18);
     # False / 0 gives the paper's controller. Measured with the shipped checkpoints on 300 random worlds
-    # (seed 7), none against all: paper 96.7 → 99.3 % goal, Burger 71.7 → 98.0 %, Waffle Pi 87.7 → 99.3 %.
+    # (seed 7), none against all: paper 98.7 → 98.3 % goal, Burger 69.3 → 97.0 %, Waffle Pi 87.0 → 99.7 %.
     # Goal-seeking ranks only the candidates that satisfy the CBF and the CLF condition when any does:
     # the penalty argmin alone can pick a slow input that fails the CLF (λ1‖u‖ outbids a small V
     # decrease, e.g. facing away from a goal 0.4 m off) and then explores with a goal-reaching input at hand.

@@ -39,7 +39,7 @@ import numpy as np
 import torch
 
 from locus_runtime.baselines.state_cbf import StateCBFPolicy
-from locus_runtime.certificates import Bounds, Certificates, StateCertificates
+from locus_runtime.certificates import FLOOR_FRACTION, Bounds, Certificates, StateCertificates
 from locus_runtime.config import ConfigError
 from locus_runtime.dynamics import arc_motion, compose, goal_in_body, reexpress_points
 from locus_runtime.evaluation import run_episodes
@@ -92,6 +92,9 @@ class TrainConfig:
     # such scans safe: the previous checkpoints reached more goals that way (Burger 94 % vs 89 %), with
     # 15 % of episodes inside d_c (README "Certificates outside the training room").
     prior_floor: bool = True
+    # ... and wherever a return is nearer than (1 + floor_fraction)·d_c (`Bounds.for_profile`): the rays'
+    # angular gaps hide corners. 0 is the previous checkpoints' floor at d_c.
+    floor_fraction: float = FLOOR_FRACTION
     l2_weight: float = 1e-4
     keep_candidates: int = 4
 
@@ -115,7 +118,8 @@ def descent_reach(profile: RobotProfile, goal_reach: float) -> float:
 
 
 def certificate_bounds(profile: RobotProfile, cfg: TrainConfig) -> Bounds:
-    return Bounds.for_profile(profile, descent_reach(profile, cfg.goal_reach), prior_floor=cfg.prior_floor)
+    return Bounds.for_profile(profile, descent_reach(profile, cfg.goal_reach), prior_floor=cfg.prior_floor,
+                              floor_fraction=cfg.floor_fraction)
 
 
 # ---------------------------------------------------------------- data

@@ -83,7 +83,8 @@ def test_shipped_checkpoints(scans, name):
 
 
 @pytest.mark.parametrize("bounds", [Bounds(0.05, 0.15, 20.0, 28.3), Bounds(0.05, 0.15, 20.0, 28.3, prior_floor=True),
-                                    None], ids=["bounded", "prior_floor", "unbounded"])
+                                    Bounds(0.05, 0.15, 20.0, 28.3, prior_floor=True, floor_margin=0.03), None],
+                         ids=["bounded", "prior_floor", "floor_margin", "unbounded"])
 def test_random_models_in_and_beyond_the_squash(scans, bounds):
     torch.manual_seed(0)
     # residuals of order 1 against bounds of 0.05–0.15: the squash's saturated part is exercised too
@@ -197,7 +198,8 @@ def test_static_runtime_and_graph_executor_tails_give_the_same_values(scans, mon
     """Where torch has NNC's LLVM backend the tail runs on the graph executor instead of Static Runtime
     (whose tanh is then approximate): both give the same numbers, bit for bit, and eager's."""
     profile = load_profile("paper")
-    model = with_random_residuals(Certificates(0.2, bounds=Bounds(0.05, 0.15, 20.0, 28.3, prior_floor=True)), 1.0)
+    model = with_random_residuals(Certificates(0.2, bounds=Bounds(0.05, 0.15, 20.0, 28.3, prior_floor=True,
+                                                                     floor_margin=0.03)), 1.0)
     points, goals = scans["paper_points"], scans["paper_goals"]
     static = CandidateEvaluator(model, motions_of(profile))
     static(points[:1], goals[:1])

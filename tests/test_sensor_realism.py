@@ -159,7 +159,7 @@ def test_eval_records_the_sensor_options(tmp_path):
 # Paper environments (seed 0) and lidar seeds where LOCUS (the shipped checkpoint), with σ = 1 cm, 5 %
 # dropped and 1 % spurious returns per native beam min-pooled without the speckle filter, collided (the
 # first three found, searching envs 0-199 with lidar seeds 0-2; re-found when the checkpoint changes).
-COLLIDED_UNFILTERED = [(0, 1), (3, 2), (4, 0)]
+COLLIDED_UNFILTERED = [(25, 2), (30, 1), (45, 1)]
 
 
 def test_speckle_filter_keeps_locus_safe_where_it_collided_without(paper):

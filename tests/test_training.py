@@ -203,6 +203,7 @@ def test_shipped_checkpoints_load_for_their_profiles(profile, kind):
     if kind == "locus":  # trained in the random worlds, bounded
         assert meta["worlds"] == "mixed" and model.bounds is not None and "--worlds mixed" in meta["command"]
         assert model.bounds.prior_floor and "--no-prior-floor" not in meta["command"]
+        assert model.bounds.floor_margin == pytest.approx(0.15 * meta["collision_margin"])  # corners between rays
     assert (path.parent / f"{kind}_metrics.json").is_file()
 
 
@@ -218,14 +219,16 @@ def _wild(model):
 @pytest.mark.parametrize("profile_name", ["paper", "turtlebot3_burger", "turtlebot3_waffle_pi"])
 def test_bounded_h_never_calls_a_clear_scan_unsafe_nor_a_blocked_one_safe(profile_name, prior_floor):
     """Whatever the weights: h < 0 when every return lies beyond d_c + h_above; h > 0 when one lies
-    inside d_c (with the prior floor, every shipped checkpoint) or inside d_c − h_below (without)."""
+    inside d_c + floor_margin (with the prior floor, every shipped checkpoint) or inside d_c − h_below
+    (without)."""
     from locus_runtime.certificates import Bounds  # noqa: PLC0415
 
     profile = load_profile(profile_name)
-    bounds = dataclasses.replace(Bounds.for_profile(profile, 20.0), prior_floor=prior_floor)
+    bounds = Bounds.for_profile(profile, 20.0, prior_floor=prior_floor)
     d_c = profile.collision_margin
     assert bounds.h_above <= min(d_c, profile.safe_distance - d_c)
-    blocked = d_c if prior_floor else d_c - bounds.h_below
+    assert bounds.floor_margin == (pytest.approx(0.15 * d_c) if prior_floor else 0.0)
+    blocked = d_c + bounds.floor_margin if prior_floor else d_c - bounds.h_below
     rng = np.random.default_rng(0)
     for seed in range(5):
         torch.manual_seed(seed)
@@ -238,9 +241,9 @@ def test_bounded_h_never_calls_a_clear_scan_unsafe_nor_a_blocked_one_safe(profil
             h_far = model.h(torch.as_tensor(np.stack([far * np.cos(bearings), far * np.sin(bearings)], -1)).float())
             h_near = model.h(torch.as_tensor(np.stack([near * np.cos(bearings), near * np.sin(bearings)], -1)).float())
         assert (h_far < 0).all() and (h_near > 0).all()
-    if prior_floor:  # continuous at the boundary: a nearest return δ beyond d_c gives h ≥ 2·prior = −2δ
+    if prior_floor:  # continuous at the boundary: a nearest return δ beyond d_c + m gives h ≥ −2δ
         edge = far.copy()
-        edge[:, 0] = d_c + 1e-3
+        edge[:, 0] = blocked + 1e-3
         with torch.no_grad():
             h_edge = model.h(torch.as_tensor(np.stack([edge * np.cos(bearings), edge * np.sin(bearings)], -1)).float())
         assert (h_edge >= -2e-3 - 1e-5).all()
@@ -271,7 +274,7 @@ def test_bounded_v_grows_like_its_prior_for_far_goals():
 def test_bounded_checkpoint_round_trips_its_bounds(tmp_path):
     from locus_runtime.certificates import Bounds  # noqa: PLC0415
 
-    bounds = Bounds(0.05, 0.15, 4.2, 5.9)
+    bounds = Bounds(0.05, 0.15, 4.2, 5.9, prior_floor=True, floor_margin=0.03)
     model = with_random_residuals(Certificates(0.2, bounds=bounds))
     burger = load_profile("turtlebot3_burger")
     save_checkpoint(tmp_path / "b.pt", model, metadata_for(burger, command="t", seed=0, kind="locus"))
@@ -281,6 +284,12 @@ def test_bounded_checkpoint_round_trips_its_bounds(tmp_path):
     torch.testing.assert_close(loaded.V(goal), model.V(goal))
     with pytest.raises(Exception, match="h_above"):
         Bounds(0.05, -1.0, 4.2, 5.9)
+    with pytest.raises(Exception, match="floor_margin"):
+        Bounds(0.05, 0.15, 4.2, 5.9, prior_floor=True, floor_margin=0.15)  # the residual cannot reach it
+    with pytest.raises(Exception, match="floor_margin: needs prior_floor"):
+        Bounds(0.05, 0.15, 4.2, 5.9, floor_margin=0.03)
+    old = {k: v for k, v in meta["certificate"].items() if k != "floor_margin"}  # a checkpoint from before it
+    assert Bounds(**old).floor_margin == 0.0
 
 
 def test_v_stays_at_its_prior_unless_asked_to_learn_it():

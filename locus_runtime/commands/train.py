@@ -54,31 +54,38 @@ def train(
                                  "½(1 − cos φ), which reached more goals in our measurements)"),
     prior_floor: bool = typer.Option(True, help="keep h at least its distance prior wherever a return is nearer "
                                      "than d_c (--no-prior-floor: the residual may call such scans safe)"),
+    floor_fraction: float = typer.Option(None, min=0.0, help="with the prior floor, h > 0 wherever a return is "
+                                         "nearer than (1 + this)·d_c, as corners hide between rays (default 0.15; "
+                                         "0: at d_c)"),
     threads: int = typer.Option(1, min=1, help="torch CPU threads"),
 ) -> None:
     """Train certificates in random training worlds (or the paper's one room) and write checkpoint, metrics and loss plot."""
     import torch  # noqa: PLC0415
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn  # noqa: PLC0415
 
-    from locus_runtime.certificates import metadata_for, save_checkpoint  # noqa: PLC0415
+    from locus_runtime.certificates import FLOOR_FRACTION, metadata_for, save_checkpoint  # noqa: PLC0415
     from locus_runtime.profiles import load_profile  # noqa: PLC0415
     from locus_runtime.training import TRAIN_ENV_SEED, TrainConfig, train as run_training  # noqa: PLC0415
 
     if kind not in ("locus", "state_cbf"):
         raise typer.BadParameter(f"--kind must be locus or state_cbf, got {kind!r}")
     torch.set_num_threads(threads)
+    floor_fraction = (FLOOR_FRACTION if floor_fraction is None else floor_fraction) if prior_floor else 0.0
     robot = load_profile(profile)
     env_seed = TRAIN_ENV_SEED if env_seed is None else env_seed
     worlds = worlds or ("paper" if kind == "state_cbf" else "mixed")
     if worlds not in ("mixed", "paper"):
         raise typer.BadParameter(f"--worlds must be mixed or paper, got {worlds!r}")
     cfg = TrainConfig(kind=kind, worlds=worlds, n_worlds=n_worlds, epochs=epochs, samples=samples, seed=seed,
-                      env_seed=env_seed, learn_v=learn_v, prior_floor=prior_floor)
+                      env_seed=env_seed, learn_v=learn_v, prior_floor=prior_floor,
+                      floor_fraction=floor_fraction)
     command = shlex.join(["locus", "train", "--profile", profile, "--out", str(out), "--epochs", str(epochs),
                           "--samples", str(samples), "--seed", str(seed), "--kind", kind, "--worlds", worlds]
                          + (["--n-worlds", str(n_worlds)] if worlds == "mixed" else [])
                          + (["--learn-v"] if learn_v else [])
                          + ([] if prior_floor else ["--no-prior-floor"])
+                         + (["--floor-fraction", f"{floor_fraction:g}"] if prior_floor and floor_fraction != FLOOR_FRACTION
+                            else [])
                          + (["--env-seed", str(env_seed)] if env_seed != TRAIN_ENV_SEED else []))
 
     columns = (TextColumn("[bold]train {task.fields[what]}"), BarColumn(), TextColumn("epoch {task.completed}/{task.total}"),
