@@ -191,21 +191,22 @@ class Recorder:
                 progress(self.stats)
 
     def stop(self) -> RecorderStats:
-        """Stop receiving, write the backlog, close the file with its index and final statistics."""
+        """Stop receiving, write the backlog, close the file with its index and final statistics, then
+        the session: the file is whole before anything waits on the network."""
         for sub in self._subs:
             try:
                 sub.undeclare()
             except Exception:  # noqa: BLE001 - the session may already be gone; closing must finish
                 pass
         self._subs.clear()
-        if self._session is not None:
-            self._session.close()
-            self._session = None
         self.drain()
         self.stats.topics = len({k for k, _ in self._channels})
         self.stats.duration_s = round(time.monotonic() - self._started, 3) if self._started else 0.0
         self.sink.add_metadata("locus.recorder_stats", {k: str(v) for k, v in asdict(self.stats).items()})
         self.sink.close()
+        if self._session is not None:
+            self._session.close()
+            self._session = None
         return self.stats
 
 

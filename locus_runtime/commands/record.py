@@ -1,6 +1,7 @@
 """`locus record | info | replay | check | recover` and `locus bench record`: recorded sessions."""
 from __future__ import annotations
 
+import faulthandler
 import json
 import signal
 import sys
@@ -21,8 +22,13 @@ def _fail(message: str, code: int = 2):
 
 
 def _stop_on_signals(event: threading.Event) -> None:
+    def stop(*_):
+        # a shutdown still running 5 s later prints every thread's stack: the launcher kills at 10 s
+        faulthandler.dump_traceback_later(5.0, exit=False)
+        event.set()
+
     for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: event.set())
+        signal.signal(sig, stop)
 
 
 @app.command()
@@ -57,6 +63,7 @@ def record(
             rec.run(duration, progress=lambda s: live.update(
                 f"received {s.received}  written {s.written}  backlog peak {s.max_backlog}  untyped {s.untyped}"))
     stats = rec.stop()
+    faulthandler.cancel_dump_traceback_later()
     typer.echo(json.dumps({"output": str(output), **stats.__dict__}), err=True)
 
 
@@ -156,6 +163,7 @@ def replay(
         stats = run_replay(src, endpoint, rate, loop, topics, start, end, robot, scan_topic, odom_topic, stop)
     except (SourceError, ValueError) as exc:
         _fail(str(exc))
+    faulthandler.cancel_dump_traceback_later()
     typer.echo(json.dumps(stats.__dict__), err=True)
 
 
