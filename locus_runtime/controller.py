@@ -16,7 +16,8 @@ candidates meeting both conditions (`goal_needs_clf`), turns in place meet the C
 (`turn_in_place_safe`), the band re-centres when exploration has drifted out of it
 (`explore_reanchor`), exploration also ends once the goal is nearer than at entry
 (`explore_exit_range`), and it follows a level set a little beyond d_c (`explore_level_weight`,
-`explore_level_offset`; the TurtleBots).
+`explore_level_offset`) with the turning direction of the robot's first exploration
+(`explore_keep_turn`; both the TurtleBots').
 """
 from __future__ import annotations
 
@@ -55,18 +56,18 @@ class HybridState:
     mode: np.ndarray  # (N,) int: GOAL_SEEKING or EXPLORATORY
     h0: np.ndarray  # (N,) h when exploration began
     V0: np.ndarray  # (N,) V when exploration began
-    turn: np.ndarray | None = None  # (N,) ±1: turning direction preferred in this exploration
+    turn: np.ndarray | None = None  # (N,) ±1: turning direction preferred in exploration (0: none drawn yet)
     rho0: np.ndarray | None = None  # (N,) goal range when exploration began
 
     def __post_init__(self):
         if self.turn is None:
-            self.turn = np.ones(len(self.mode))
+            self.turn = np.zeros(len(self.mode))
         if self.rho0 is None:
             self.rho0 = np.zeros(len(self.mode))
 
     @classmethod
     def initial(cls, n: int) -> "HybridState":
-        return cls(np.zeros(n, dtype=np.int64), np.zeros(n), np.zeros(n), np.ones(n), np.zeros(n))
+        return cls(np.zeros(n, dtype=np.int64), np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n))
 
     def take(self, idx) -> "HybridState":
         return HybridState(self.mode[idx].copy(), self.h0[idx].copy(), self.V0[idx].copy(), self.turn[idx].copy(),
@@ -198,7 +199,8 @@ class HybridController:
             choice = cbf_viol.argmin()
         if mode[0] == GOAL_SEEKING and V_next[choice] - cfg.alpha_v * V > 0:
             mode[0], h0[0], V0[0], rho0[0] = EXPLORATORY, h, V, rho
-            turn[:] = rng.choice([-1.0, 1.0], 1)
+            if not (cfg.explore_keep_turn and turn[0]):
+                turn[:] = rng.choice([-1.0, 1.0], 1)
 
         if mode[0] == EXPLORATORY:
             logits = self.explore_logits(vals, cbf_viol[None], h0, turn)
@@ -253,9 +255,10 @@ class HybridController:
         clf_fails = vals.V_next[rows, choice] - self.cfg.alpha_v * vals.V > 0
         enter = (mode == GOAL_SEEKING) & clf_fails
         mode[enter], h0[enter], V0[enter], rho0[enter] = EXPLORATORY, vals.h[enter], vals.V[enter], vals.rho[enter]
-        entering = int(enter.sum())
-        if entering:  # a draw of none leaves the generator as it is: skipping it changes no later draw
-            turn[enter] = rng.choice([-1.0, 1.0], entering)
+        draw = enter & (turn == 0) if self.cfg.explore_keep_turn else enter  # kept: only a first exploration draws
+        drawing = int(draw.sum())
+        if drawing:  # a draw of none leaves the generator as it is: skipping it changes no later draw
+            turn[draw] = rng.choice([-1.0, 1.0], drawing)
 
         explore = mode == EXPLORATORY
         if explore.any():

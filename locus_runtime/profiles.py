@@ -97,6 +97,10 @@ class ControllerConfig:
     # κ: in exploration prefer turning one way (±1 drawn on entry) by −κ·turn·ω/ω_max. With the argmax
     # (T = 0) near-tied in-place turns otherwise flip left/right forever in a corner: a deadlock.
     explore_turn_bias: float = 0.0
+    # Keep that direction for the robot's later explorations too (drawn at its first), as a bug
+    # algorithm keeps one side of the wall: drawn anew at each entry, a robot that left exploration an
+    # instant early came back round a corner the other way, into the dead-end arm of an L or a T.
+    explore_keep_turn: bool = False
     # Exploratory inputs are sampled from Pr(u)^(1/T): T = 1 is the paper's distribution, T = 0 its
     # argmax (the research code's deterministic choice); small T keeps the code's boundary-following
     # behaviour while staying random, as the liveness argument (paper Lemma 2) needs.
@@ -108,9 +112,9 @@ class ControllerConfig:
     # centimetres off the ground truth that judges arrival: stopping right at the tolerance could
     # leave the robot just outside it for good.
     stop_fraction: float = 0.5
-    # Rules of this implementation, not the paper's (README "Differences from the paper", rows 14–18);
+    # Rules of this implementation, not the paper's (README "Differences from the paper", rows 14–19);
     # False / 0 gives the paper's controller. Measured with the shipped checkpoints on 300 random worlds
-    # (seed 7), none against all: paper 98.7 → 98.3 % goal, Burger 69.3 → 97.0 %, Waffle Pi 87.0 → 99.7 %.
+    # (seed 7), none against all: paper 98.7 → 98.3 % goal, Burger 69.3 → 97.3 %, Waffle Pi 87.0 → 99.3 %.
     # Goal-seeking ranks only the candidates that satisfy the CBF and the CLF condition when any does:
     # the penalty argmin alone can pick a slow input that fails the CLF (λ1‖u‖ outbids a small V
     # decrease, e.g. facing away from a goal 0.4 m off) and then explores with a goal-reaching input at hand.

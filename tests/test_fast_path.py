@@ -226,7 +226,7 @@ def random_decision_inputs(rng, b: int, k: int):
     V_next = V[:, None] * rng.uniform(low, 1.03, (b, k)) + rng.normal(0, 0.02, (b, k))
     rho = rng.uniform(0, 6, b) * (rng.random(b) < 0.95) + 0.02
     state = ctl.HybridState(rng.integers(0, 2, b), h + rng.normal(0, 0.4, b), V * rng.uniform(0.95, 1.1, b),
-                            rng.choice([-1.0, 1.0], b), rng.uniform(0, 6, b))
+                            rng.choice([-1.0, 0.0, 1.0], b), rng.uniform(0, 6, b))
     return ctl.CandidateValues(h, V, h_next, V_next, rho), state
 
 
@@ -240,6 +240,7 @@ def test_select_for_one_robot_decides_as_the_batched_path(name):
                 {"turn_in_place_safe": False, "goal_needs_clf": False},
                 {"explore_reanchor": False, "explore_exit_range": 0.0},
                 {"explore_turn_bias": 0.5, "explore_temperature": 0.0},
+                {"explore_keep_turn": True, "explore_turn_bias": 0.5, "explore_temperature": 0.0},
                 {"goal_lambdas": (0.02, 0.5, 500.0), "leak": 0.0}, {"leak": 1.5, "clf_term": "leaky"}, {"leak": -0.2}]
     gen = np.random.default_rng(3)
     controller = ctl.HybridController(profile)

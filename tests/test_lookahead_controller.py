@@ -133,6 +133,25 @@ def test_mode_switching_records_h0_v0_and_returns(paper):
     assert dec.mode[0] == GOAL_SEEKING and dec.index[0] == expected
 
 
+@pytest.mark.parametrize("keep", [False, True])
+def test_exploration_direction_is_drawn_once_per_robot_when_kept(paper, keep):
+    """`explore_keep_turn`: the turning direction drawn at a robot's first exploration is kept for its
+    later ones (a bug algorithm's one side of the wall); otherwise every entry draws it anew."""
+    ctl = with_settings(HybridController(paper), explore_keep_turn=keep)
+    k = len(ctl.grid)
+    stuck = CandidateValues(h=np.full(64, -0.5), V=np.full(64, 2.0), h_next=np.full((64, k), -0.45),
+                            V_next=np.full((64, k), 2.5), rho=np.full(64, 2.0))  # every robot enters exploration
+    first = ctl.select(stuck, HybridState.initial(64), np.random.default_rng(0))[1].turn
+    assert set(first) == {-1.0, 1.0}  # drawn, both ways among 64 robots
+    again = HybridState.initial(64)
+    again.turn[:] = first  # back in goal-seeking after that first exploration
+    second = ctl.select(stuck, again, np.random.default_rng(1))[1].turn
+    assert np.array_equal(second, first) == keep
+    one = HybridState.initial(1)
+    one.turn[:] = -1.0
+    assert all(ctl.select(stuck.take([0]), one, np.random.default_rng(s))[1].turn[0] == -1.0 for s in range(8)) == keep
+
+
 def test_exploration_samples_inside_the_band(paper):
     ctl = HybridController(paper)
     ctl.cfg = type(ctl.cfg)(**{**ctl.cfg.__dict__, "explore_temperature": 1.0})  # the paper's distribution

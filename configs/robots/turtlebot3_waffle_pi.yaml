@@ -65,3 +65,8 @@ controller:
   # 98 -> 99 %, office 46 -> 74 %. lambda5 = 30 does nothing: it must outweigh lambda3's step between speeds.
   explore_level_weight: 300.0
   explore_level_offset: 0.1
+  # Keep the turning direction drawn at the robot's first exploration for its later ones (one side of
+  # the wall, as a bug algorithm): drawn anew at each entry, the robot came back round an L or T corner
+  # the other way, into the dead-end arm. Office suite, seeds 7 and 3 (100 each): Burger 74 / 77 ->
+  # 80 / 75 %, Waffle Pi 62 / 60 -> 79 / 68 %; own worlds unchanged. Not in `paper`: 95 / 95 -> 90 / 92 %.
+  explore_keep_turn: true
