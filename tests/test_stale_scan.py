@@ -134,35 +134,47 @@ def certificate_evaluator(tmp_path: Path, endpoint: str, sim_time: bool = False,
     return proc, log
 
 
+class ReceivedCertificates:
+    """Every CertificateState the evaluator publishes, collected on the bus's receive thread."""
+
+    def __init__(self, bus: Bus):
+        self.items, self.lock = [], threading.Lock()
+        bus.subscribe("certificates", self._on_cert)
+
+    def _on_cert(self, raw) -> None:
+        with self.lock:
+            self.items.append(raw.decode("locus_msgs/msg/CertificateState"))
+
+    def first(self, pred, timeout: float = 3.0):
+        """The first certificate `pred` accepts, waiting up to `timeout` s for it (None if none came)."""
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            with self.lock:
+                hit = next((c for c in self.items if pred(c)), None)
+            if hit is not None:
+                return hit
+            time.sleep(0.01)
+        return None
+
+
+def wait_until_alive(bus: Bus, proc: subprocess.Popen, log: Path) -> None:
+    deadline = time.monotonic() + 90
+    while "certificate_evaluator" not in bus.alive_nodes(0.5):
+        assert proc.poll() is None and time.monotonic() < deadline, log.read_text()
+
+
 @pytest.mark.timeout(120)
 def test_evaluator_reuses_a_scan_in_the_frame_odometry_moved_to(router, tmp_path):
     world = closed_room()
     ranges = cast_ranges(world, POSE_A[None], BURGER.lidar)[0]
     goal_world = np.array([-1.2, 1.5])
     proc, log = certificate_evaluator(tmp_path, router)
-    certs, lock = [], threading.Lock()
     try:
         with Bus("stale", router) as bus:
-            def on_cert(raw):
-                with lock:
-                    certs.append(raw.decode("locus_msgs/msg/CertificateState"))
-
-            bus.subscribe("certificates", on_cert)
-            deadline = time.monotonic() + 90
-            while "certificate_evaluator" not in bus.alive_nodes(0.5):
-                assert proc.poll() is None and time.monotonic() < deadline, log.read_text()
+            certs = ReceivedCertificates(bus)
+            wait_until_alive(bus, proc, log)
             pubs = {t: bus.publisher(t, block=True) for t in ("odom", "goal_relative", "scan")}
             assert all(p.wait_matched(10.0) for p in pubs.values())
-
-            def first(pred, timeout=3.0):
-                end = time.monotonic() + timeout
-                while time.monotonic() < end:
-                    with lock:
-                        hit = next((c for c in certs if pred(c)), None)
-                    if hit is not None:
-                        return hit
-                    time.sleep(0.01)
-                return None
 
             # odometry at the scan's instant (pose A) and 0.05 s later, turned 30° (pose B); the goal of pose B
             t0 = time.time()
@@ -177,13 +189,13 @@ def test_evaluator_reuses_a_scan_in_the_frame_odometry_moved_to(router, tmp_path
             time.sleep(0.05)
             scan = m.laser_scan(t0, ranges, BURGER.lidar)
             pubs["scan"].put(scan)
-            stale = first(lambda c: c.stale_scan and c.scan_seq == 1)
+            stale = certs.first(lambda c: c.stale_scan and c.scan_seq == 1)
             assert stale is not None, log.read_text()
 
             # a scan with no odometry at its stamp: evaluated fresh, its re-use withheld
             pubs["scan"].put(m.laser_scan(time.time(), ranges, BURGER.lidar))
-            assert first(lambda c: not c.stale_scan and c.scan_seq == 2) is not None
-            assert first(lambda c: c.stale_scan and c.scan_seq == 2, timeout=0.6) is None
+            assert certs.first(lambda c: not c.stale_scan and c.scan_seq == 2) is not None
+            assert certs.first(lambda c: c.stale_scan and c.scan_seq == 2, timeout=0.6) is None
     finally:
         proc.terminate()
         proc.wait(timeout=20)
@@ -216,30 +228,17 @@ def test_a_scan_arriving_after_its_instant_was_decided_is_not_evaluated_twice(ro
     pairing a command with the wrong one (seen under load: a false CBF rejection stopped the robot)."""
     ranges = cast_ranges(closed_room(), POSE_A[None], BURGER.lidar)[0]
     proc, log = certificate_evaluator(tmp_path, router, sim_time=True, compensate_stale=False)
-    certs, lock = [], threading.Lock()
     try:
         with Bus("stale", router) as bus:
-            def on_cert(raw):
-                with lock:
-                    certs.append(raw.decode("locus_msgs/msg/CertificateState"))
-
-            bus.subscribe("certificates", on_cert)
+            certs = ReceivedCertificates(bus)
             pubs = {t: bus.publisher(t, block=True) for t in ("clock", "goal_relative", "scan")}
             pubs["clock"].put(m.clock(0.0))  # the node starts ticking on the first clock sample
-            deadline = time.monotonic() + 90
-            while "certificate_evaluator" not in bus.alive_nodes(0.5):
-                assert proc.poll() is None and time.monotonic() < deadline, log.read_text()
+            wait_until_alive(bus, proc, log)
             assert all(p.wait_matched(10.0) for p in pubs.values())
 
-            def certificate(stamp, stale, timeout=5.0):
-                end = time.monotonic() + timeout
-                while time.monotonic() < end:
-                    with lock:
-                        hit = [c for c in certs if c.stale_scan == stale and abs(m.stamp_seconds(c.header.stamp) - stamp) < 1e-6]
-                    if hit:
-                        return hit[0]
-                    time.sleep(0.01)
-                return None
+            def certificate(stamp, stale):
+                return certs.first(lambda c: c.stale_scan == stale
+                                   and abs(m.stamp_seconds(c.header.stamp) - stamp) < 1e-6, timeout=5.0)
 
             pubs["goal_relative"].put(m.make("locus_msgs/msg/GoalRelative", 0.0, "base_link", x=2.0, y=0.0, range=2.0,
                                              bearing=0.0, goal_x=2.0, goal_y=0.0))
@@ -251,8 +250,8 @@ def test_a_scan_arriving_after_its_instant_was_decided_is_not_evaluated_twice(ro
             pubs["clock"].put(m.clock(0.3))
             pubs["scan"].put(m.laser_scan(0.3, ranges, BURGER.lidar))
             assert certificate(0.3, stale=False) is not None, log.read_text()
-            with lock:
-                stamps = [round(m.stamp_seconds(c.header.stamp), 6) for c in certs]
+            with certs.lock:
+                stamps = [round(m.stamp_seconds(c.header.stamp), 6) for c in certs.items]
             assert stamps.count(0.2) == 1, stamps
     finally:
         proc.terminate()
